@@ -50,10 +50,8 @@ until ``connect()`` succeeds again. The executive turns the exception into its F
 from __future__ import annotations
 
 import os
-import threading
 import time
-from dataclasses import dataclass, field, fields
-from typing import NoReturn
+from dataclasses import dataclass, fields
 
 import numpy as np
 
@@ -69,10 +67,11 @@ from rigvid.drivers.aloha_bus import (
     unpack_present,
 )
 from rigvid.drivers.aloha_calibration import ArmCalibration, default_calibration, load_calibration
+from rigvid.drivers.bus_arm import BusArm, BusGripper, grasp_stalled
 from rigvid.drivers.description import RobotDescription
 from rigvid.drivers.descriptions.aloha import JOINTS, bimanual_base_poses, vx300s
 from rigvid.drivers.errors import RigvidError
-from rigvid.drivers.hal import ArmState, GripperState, JointLimits, MonotonicClock, Robot
+from rigvid.drivers.hal import GripperState, MonotonicClock, Robot, RobotWithClosers
 from rigvid.drivers.units import dxl_amps_to_current_units, dxl_current_units_to_amps, dxl_velocity_units_to_rad_s
 
 # ------------------------------------------------------------------------------ the hardware
@@ -212,35 +211,26 @@ def default_arm_id(port: str) -> str:
 # ------------------------------------------------------------------------------ the arm
 
 
-class AlohaArm:
+class AlohaArm(BusArm):
     """One vx300s follower arm on one bus (see the module docstring). Thread-safe: one lock per arm."""
 
+    fault_type = AlohaFault
+    torque_off_words = "torque off"
+    all_off_note = "torque is off on every motor"
+
     def __init__(self, config: AlohaConfig, description: RobotDescription | None = None, name: str | None = None):
-        self.config = config
-        self.description = description or vx300s()
         self.calibration = config.calibration or default_calibration(default_arm_id(config.port))
-        self.name = name or f"aloha:{self.calibration.arm_id}"
-        lim = self.description.limits
-        self._limits = JointLimits(
-            names=lim.names,
-            q_min=np.maximum(lim.q_min, self.calibration.q_min),
-            q_max=np.minimum(lim.q_max, self.calibration.q_max),
-            v_max=lim.v_max.copy(), a_max=lim.a_max.copy(), j_max=lim.j_max.copy(),
-        )
+        super().__init__(config, description or vx300s(), name or f"aloha:{self.calibration.arm_id}", len(JOINTS),
+                         self.calibration.q_min, self.calibration.q_max)
         self.stats = DriverStats()
         self.bus_stats = BusStats()
         #: Notes from connect (configuration changed, slow USB latency timer, errors cleared).
         self.warnings: list[str] = []
-        self._lock = threading.RLock()
         self._bus: DynamixelBus | None = None
         self._reader = self._writer = None
-        self._enabled = False
-        self._fault: AlohaFault | None = None
         n = len(JOINTS)
         self._ticks = np.zeros(n, dtype=np.int64)
         self._velocity_units = np.zeros(n, dtype=np.int64)
-        self._q, self._dq = np.zeros(n), np.zeros(n)
-        self._t = -np.inf
         self._currents = np.zeros(n + 1, dtype=np.int64)  # arm joints then gripper, register units
         self._gripper_ticks = 0
         self._gripper_velocity = 0
@@ -251,54 +241,33 @@ class AlohaArm:
         self._health_turn = 0
         self.gripper = AlohaGripper(self)
 
-    # -- HAL properties ----------------------------------------------------------------------
-    @property
-    def limits(self) -> JointLimits:
-        return self._limits
-
-    @property
-    def control_rate_hz(self) -> float:
-        return self.description.control_rate_hz
-
     @property
     def connected(self) -> bool:
         return self._bus is not None and self._bus.is_open
 
-    @property
-    def enabled(self) -> bool:
-        return self._enabled
-
-    @property
-    def fault(self) -> AlohaFault | None:
-        """The latched fault, if any (cleared by a successful connect)."""
-        return self._fault
-
-    # -- lifecycle ---------------------------------------------------------------------------
-    def connect(self) -> None:
-        """Open, discover, check and configure the bus (a reconnect starts over); see the module doc."""
-        with self._lock:
-            self._close_bus()
-            self._fault, self._enabled = None, False
-            cfg = self.config
-            bus = DynamixelBus(cfg.port, cfg.baud, MOTOR_NAMES, retries=cfg.retries,
-                               latency_timer_ms=cfg.latency_timer_ms, stats=self.bus_stats)
-            bus.open()
-            done = False
-            try:
-                self.warnings = list(bus.warnings)
-                self._discover(bus)
-                self._check_hardware_errors(bus, clear=cfg.clear_errors_on_connect)
-                self._configure(bus)
-                self._check_shadows(bus)
-                self._bus = bus
-                self._reader = bus.sync_reader(PRIMARY_IDS, ADDR_PRESENT_CURRENT, PRESENT_BLOCK_BYTES)
-                self._writer = bus.sync_writer(PRIMARY_IDS, ADDR_GOAL_POSITION, 4)
-                self._apply(self._reader.read())
-                done = True
-            finally:
-                if not done:
-                    self._bus = None
-                    bus.close()
+    # -- lifecycle (connect, disable, disconnect, read_state, write_position, stop: BusArm) --
+    def _open(self) -> None:
+        """Open, discover, check and configure the bus; see the module doc."""
+        cfg = self.config
+        bus = DynamixelBus(cfg.port, cfg.baud, MOTOR_NAMES, retries=cfg.retries,
+                           latency_timer_ms=cfg.latency_timer_ms, stats=self.bus_stats)
+        bus.open()
+        done = False
+        try:
+            self.warnings = list(bus.warnings)
+            self._discover(bus)
+            self._check_hardware_errors(bus, clear=cfg.clear_errors_on_connect)
+            self._configure(bus)
+            self._check_shadows(bus)
+            self._bus = bus
+            self._reader = bus.sync_reader(PRIMARY_IDS, ADDR_PRESENT_CURRENT, PRESENT_BLOCK_BYTES)
+            self._writer = bus.sync_writer(PRIMARY_IDS, ADDR_GOAL_POSITION, 4)
+            self._apply(self._reader.read())
+            done = True
+        finally:
+            if not done:
+                self._bus = None
+                bus.close()
 
     def enable(self) -> None:
         """Goal := present position, then torque on (shadows follow), checked on every motor."""
@@ -326,59 +295,16 @@ class AlohaArm:
                 self._trip(f"{self.name}: enabling failed: {exc}")
             self._enabled = True
 
-    def disable(self) -> None:
-        """Torque off on every motor (each one tried); raises naming those that did not confirm."""
-        with self._lock:
-            self._enabled = False
-            if not self.connected:
-                return
-            failures = self._torque_off_all()
-            if failures:
-                raise AlohaFault(f"{self.name}: torque off not confirmed by {'; '.join(failures)}")
+    # -- every tick (read_state: one sync read of present current/velocity/position, arm and gripper) --
+    def _command(self, goal: np.ndarray) -> None:
+        """One sync write of Goal Position."""
+        self._goal[: len(ARM_IDS)] = self.calibration.ticks(goal)
+        self._send_goal()
 
-    def disconnect(self) -> None:
-        """Torque off on every motor, then close the port (even if a motor did not confirm)."""
-        with self._lock:
-            failures = self._torque_off_all() if self.connected else []
-            self._enabled = False
-            self._close_bus()
-            if failures:
-                raise AlohaFault(f"{self.name}: disconnected, but torque off was not confirmed by {'; '.join(failures)}")
-
-    # -- every tick --------------------------------------------------------------------------
-    def read_state(self) -> ArmState:
-        """One sync read of present current/velocity/position (arm and gripper); t from time.monotonic()."""
-        with self._lock:
-            self._require_connected()
-            self._refresh()
-            return ArmState(q=self._q.copy(), dq=self._dq.copy(), t=self._t)
-
-    def write_position(self, q: np.ndarray) -> None:
-        """Clip to the limits, cap the step from the present position, one sync write of Goal Position."""
-        with self._lock:
-            self._require_enabled()
-            q = np.asarray(q, dtype=float)
-            if q.shape != self._q.shape or not np.all(np.isfinite(q)):
-                raise RigvidError(f"{self.name}: command must be {self._q.size} finite joint angles, got {q.tolist()}")
-            goal = np.clip(q, self._limits.q_min, self._limits.q_max)
-            if np.any(goal != q):
-                self.stats.limit_clipped += 1
-            cap = self.config.max_step_rad
-            if np.any(np.abs(goal - self._q) > cap):
-                self.stats.step_capped += 1
-                goal = self._q + np.clip(goal - self._q, -cap, cap)
-            self._goal[: len(ARM_IDS)] = self.calibration.ticks(goal)
-            self._send_goal()
-
-    def stop(self) -> None:
-        """Hold: Goal Position := the present position just read (the gripper keeps its goal)."""
-        with self._lock:
-            self._require_connected()
-            if not self._enabled:
-                return
-            self._refresh()
-            self._goal[: len(ARM_IDS)] = self._ticks
-            self._send_goal()
+    def _hold(self) -> None:
+        """Goal Position := the present position just read (the gripper keeps its goal)."""
+        self._goal[: len(ARM_IDS)] = self._ticks
+        self._send_goal()
 
     # -- extras ------------------------------------------------------------------------------
     def present_ticks(self) -> np.ndarray:
@@ -428,7 +354,7 @@ class AlohaArm:
             return
         if not clear:
             failures = self._torque_off_all(bus)
-            note = f" (torque off NOT confirmed by {'; '.join(failures)})" if failures else ""
+            note = f" ({self._not_confirmed(failures)})" if failures else ""
             raise AlohaFault(self._hardware_error_text(errors, bus) + REBOOT_HINT + note)
         for motor_id, bits in errors.items():
             bus.reboot(motor_id)
@@ -566,30 +492,9 @@ class AlohaArm:
                 failures.append(f"{bus.label(motor.id)} ({exc})")
         return failures
 
-    def _trip(self, message: str) -> NoReturn:
-        """Fault: torque off on every motor, latch, raise."""
-        failures = self._torque_off_all() if self.connected else []
-        self._enabled = False
-        note = ("torque off NOT confirmed by " + "; ".join(failures)) if failures else "torque is off on every motor"
-        self._fault = AlohaFault(f"{message} ({note})")
-        self.stats.faults += 1
-        raise self._fault
-
-    def _require_connected(self) -> None:
-        if self._fault is not None:
-            raise self._fault
-        if not self.connected:
-            raise RigvidError(f"{self.name}: not connected")
-
-    def _require_enabled(self) -> None:
-        self._require_connected()
-        if not self._enabled:
-            raise RigvidError(f"{self.name}: not enabled; call enable() before commanding")
-
     def _close_bus(self) -> None:
-        if self._bus is not None:
-            self._bus.close()
-        self._bus = self._reader = self._writer = None
+        super()._close_bus()
+        self._reader = self._writer = None
 
     # -- internals: gripper ------------------------------------------------------------------
     def _default_force(self) -> float:
@@ -604,9 +509,7 @@ class AlohaArm:
     def _command_gripper(self, width: float, force: float | None) -> None:
         with self._lock:
             self._require_enabled()
-            lo, hi = self.gripper.width_range
-            if not (np.isfinite(width) and lo <= width <= hi):
-                raise RigvidError(f"{self.gripper.name}: width {width} m outside [{lo}, {hi}] m")
+            self._check_gripper_width(width)
             max_force = self.description.gripper.max_force
             f = self._default_force() if force is None else float(np.clip(force, 0.0, max_force))
             self._goal[-1] = self.calibration.gripper.horn_ticks(width)
@@ -628,23 +531,15 @@ class AlohaArm:
             width = g.width_of_ticks(self._gripper_ticks)
             rate = g.metres_per_rad * dxl_velocity_units_to_rad_s(float(self._gripper_velocity))
             torque = dxl_current_units_to_amps(float(self._currents[-1])) * XM430_W350_NM_PER_A
-            goal = self._gripper_goal_width
-            settled = self._t - self._gripper_command_t > GRASP_SETTLE_S
-            stalled_closing = (goal is not None and settled and goal < width - GRASP_MARGIN_M
-                               and abs(rate) < GRASP_STALL_M_S)
-            return GripperState(width=width, grasped=bool(stalled_closing), force=abs(g.force(torque)), t=self._t)
+            grasped = grasp_stalled(self._gripper_goal_width, width, rate, self._t - self._gripper_command_t)
+            return GripperState(width=width, grasped=grasped, force=abs(g.force(torque)), t=self._t)
 
 
 _REGISTER_NAMES = {ADDR_RETURN_DELAY: "Return Delay Time", ADDR_DRIVE_MODE: "Drive Mode",
                    ADDR_OPERATING_MODE: "Operating Mode", ADDR_SECONDARY_ID: "Secondary ID"}
-#: The jaws count as holding something when, this long after a command (s), they have stalled (m/s)
-#: this far short of a closing goal (m).
-GRASP_SETTLE_S = 0.25
-GRASP_STALL_M_S = 0.005
-GRASP_MARGIN_M = 0.003
 
 
-class AlohaGripper:
+class AlohaGripper(BusGripper):
     """The arm's gripper (motor 9, current-based position): width in metres, force cap in newtons.
 
     It shares the arm's bus and tick: its state comes from the arm's sync read (read afresh when
@@ -652,45 +547,13 @@ class AlohaGripper:
     the arm's sync write every tick. ``grasped``: the jaws stalled short of a closing goal.
     """
 
-    def __init__(self, arm: AlohaArm):
-        self._arm = arm
-        self.name = f"{arm.name}:gripper"
-
     @property
     def width_range(self) -> tuple[float, float]:
         g = self._arm.description.gripper
         return g.width_min, min(g.width_max, self._arm.calibration.gripper.width_max_m)
 
-    def command_width(self, width: float, force: float | None = None) -> None:
-        self._arm._command_gripper(width, force)
-
-    def read_state(self) -> GripperState:
-        return self._arm._gripper_state()
-
 
 # ------------------------------------------------------------------------------ robots
-
-
-@dataclass
-class AlohaRobot(Robot):
-    """A :class:`Robot` whose ``close`` disconnects every arm even if one fails, then runs ``closers``."""
-
-    closers: tuple = field(default=())
-
-    def close(self) -> None:
-        errors = []
-        for arm in self.arms.values():
-            try:
-                arm.disconnect()
-            except RigvidError as exc:
-                errors.append(str(exc))
-        for closer in self.closers:
-            try:
-                closer()
-            except (RigvidError, RuntimeError, OSError) as exc:
-                errors.append(str(exc))
-        if errors:
-            raise RigvidError("; ".join(errors))
 
 
 _OPTION_NAMES = tuple(f.name for f in fields(AlohaConfig) if f.name not in ("port", "baud", "calibration"))
@@ -727,7 +590,7 @@ def aloha(port: str | None = None, calibration: str | None = None, baud: int = 1
     """Registry ``aloha``: one follower arm on ``port``; ``calibration`` a file (entry ``arm_id``, or its only one)."""
     cal = arm_calibration(calibration, arm_id, port)
     arm = AlohaArm(aloha_config(port, baud, cal, options))
-    return AlohaRobot(
+    return RobotWithClosers(
         name="aloha", arms={"arm": arm}, grippers={"arm": arm.gripper}, cameras={}, clock=MonotonicClock(),
         descriptions={"arm": arm.description}, T_world_base={"arm": np.eye(4)},
     )
@@ -744,7 +607,7 @@ def aloha_bimanual(port_left: str | None = None, port_right: str | None = None, 
     for key, port in (("left", port_left), ("right", port_right)):
         cal = arm_calibration(calibration, key, port)
         arms[key] = AlohaArm(aloha_config(port, baud, cal, options), name=f"aloha:{key}")
-    return AlohaRobot(
+    return RobotWithClosers(
         name="aloha-bimanual", arms=arms, grippers={k: a.gripper for k, a in arms.items()}, cameras={},
         clock=MonotonicClock(), descriptions={k: a.description for k, a in arms.items()},
         T_world_base=bimanual_base_poses(),

@@ -14,6 +14,8 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
+from rigvid.drivers.errors import RigvidError
+
 
 @dataclass(frozen=True)
 class JointLimits:
@@ -198,3 +200,26 @@ class Robot:
     def close(self) -> None:
         for arm in self.arms.values():
             arm.disconnect()
+
+
+@dataclass
+class RobotWithClosers(Robot):
+    """A :class:`Robot` whose ``close`` disconnects every arm even if one fails, then runs ``closers``
+    (e.g. stopping a bus emulator); the failures are raised together, as one RigvidError."""
+
+    closers: tuple = field(default=())
+
+    def close(self) -> None:
+        errors = []
+        for arm in self.arms.values():
+            try:
+                arm.disconnect()
+            except RigvidError as exc:
+                errors.append(str(exc))
+        for closer in self.closers:
+            try:
+                closer()
+            except (RigvidError, RuntimeError, OSError) as exc:
+                errors.append(str(exc))
+        if errors:
+            raise RigvidError("; ".join(errors))

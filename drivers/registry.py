@@ -64,6 +64,21 @@ _ENTRIES = {
             f"{_ALOHA}:aloha_bimanual",
             f"{_ALOHA}:aloha_bimanual_descriptions",
         ),
+        RobotEntry(
+            "sim-can-arm",
+            "sim",
+            "the real CAN actuator driver on emulated MIT-mode actuators (python-can virtual bus) moving the MuJoCo "
+            "ViperX 300, in real time",
+            "rigvid.sim_backends.can_hil:sim_can_arm",
+            f"{_SIM}:aloha_descriptions",
+        ),
+        RobotEntry(
+            "can-arm",
+            "hardware",
+            "ViperX 300 built from MIT-mode CAN actuators (python-can); --can-config FILE [--can-channel NAME]",
+            "rigvid.drivers.can_robot:can_arm",
+            "rigvid.drivers.can_robot:can_arm_descriptions",
+        ),
         RobotEntry("xarm7", "hardware", "UFACTORY xArm7 + xArm Gripper (xarm-python-sdk); --ip HOST", "rigvid.drivers.xarm7:xarm7_robot", "rigvid.drivers.xarm7:xarm7_descriptions"),
         RobotEntry(
             "sim-xarm7-hil",

@@ -14,8 +14,8 @@ from importlib import resources
 from pathlib import Path
 
 import numpy as np
-import yaml
 
+from rigvid.drivers.config_files import read_yaml
 from rigvid.drivers.description import RobotDescription
 from rigvid.drivers.errors import ValidationError
 from rigvid.drivers.hal import JointLimits
@@ -108,13 +108,7 @@ def default_config_path(description: RobotDescription) -> Path:
 def load_safety_config(description: RobotDescription, path: str | Path | None = None) -> SafetyConfig:
     """Load and validate the safety configuration of ``description`` (the shipped one by default)."""
     path = Path(path) if path is not None else default_config_path(description)
-    try:
-        data = yaml.safe_load(path.read_text())
-    except FileNotFoundError:
-        raise ValidationError(f"safety config {path}: no such file") from None
-    except (OSError, UnicodeDecodeError, yaml.YAMLError) as exc:
-        raise ValidationError(f"safety config {path}: unreadable ({str(exc).splitlines()[0]})") from None
-    return parse_safety_config(data, description, str(path))
+    return parse_safety_config(read_yaml(path, "safety config"), description, str(path))
 
 
 def parse_safety_config(data, description: RobotDescription, source: str) -> SafetyConfig:

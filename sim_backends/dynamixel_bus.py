@@ -72,6 +72,7 @@ from rigvid.sim_backends.dynamixel_protocol import (
     Packet,
     PacketParser,
 )
+from rigvid.sim_backends.fault_spec import fault_float, fault_fraction, fault_int, fault_items
 
 # =========================================================================== units
 # Position, velocity and current conversions are the drivers' own (drivers/units.py, imported
@@ -992,32 +993,8 @@ FAULT_SPEC_HELP = (
 )
 
 
-def _parse_fraction(key: str, text: str) -> float:
-    value = _parse_float(key, text)
-    if not 0.0 <= value <= 1.0:
-        raise ValidationError(f"fault {key}={text}: must be a fraction in [0, 1]")
-    return value
-
-
-def _parse_float(key: str, text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise ValidationError(f"fault {key}={text}: not a number") from None
-    if not math.isfinite(value):
-        raise ValidationError(f"fault {key}={text}: not a finite number")
-    return value
-
-
-def _parse_int(key: str, text: str) -> int:
-    try:
-        return int(text, 0)
-    except ValueError:
-        raise ValidationError(f"fault {key}={text}: not an integer") from None
-
-
 def _parse_motor_id(key: str, text: str) -> int:
-    motor_id = _parse_int(key, text)
+    motor_id = fault_int(key, text)
     if not 0 <= motor_id <= proto.MAX_DEVICE_ID:
         raise ValidationError(f"fault {key}: motor ID {motor_id} outside 0..{proto.MAX_DEVICE_ID}")
     return motor_id
@@ -1026,18 +1003,13 @@ def _parse_motor_id(key: str, text: str) -> int:
 def parse_fault_spec(text: str) -> FaultSpec:
     """Parse e.g. ``"drop=0.05,corrupt=0.01,latency_ms=3,hwerror=4:0x20,overload=2"``."""
     spec = FaultSpec()
-    for item in (part.strip() for part in text.split(",")):
-        if not item:
-            continue
-        key, sep, value = (piece.strip() for piece in item.partition("="))
-        if not sep or not value:
-            raise ValidationError(f"fault {item!r}: expected KEY=VALUE ({FAULT_SPEC_HELP})")
+    for key, value in fault_items(text, FAULT_SPEC_HELP):
         if key == "drop":
-            spec = replace(spec, drop_fraction=_parse_fraction(key, value))
+            spec = replace(spec, drop_fraction=fault_fraction(key, value))
         elif key == "corrupt":
-            spec = replace(spec, corrupt_fraction=_parse_fraction(key, value))
+            spec = replace(spec, corrupt_fraction=fault_fraction(key, value))
         elif key == "latency_ms":
-            latency_ms = _parse_float(key, value)
+            latency_ms = fault_float(key, value)
             if latency_ms < 0.0:
                 raise ValidationError(f"fault latency_ms={value}: must be >= 0")
             spec = replace(spec, latency_s=latency_ms / 1000.0)
@@ -1045,20 +1017,20 @@ def parse_fault_spec(text: str) -> FaultSpec:
             motor_text, colon, bits_text = value.partition(":")
             if not colon:
                 raise ValidationError(f"fault hwerror={value}: expected ID:BITS")
-            bits = _parse_int(key, bits_text)
+            bits = fault_int(key, bits_text)
             if bits <= 0 or bits & ~HardwareError.ALL:
                 raise ValidationError(f"fault hwerror={value}: bits must be a non-empty subset of 0x3D")
             fault = HardwareErrorFault(_parse_motor_id(key, motor_text), bits)
             spec = replace(spec, hardware_errors=spec.hardware_errors + (fault,))
         elif key == "overload":
             motor_text, at, after_text = value.partition("@")
-            after_s = _parse_float(key, after_text) if at else OverloadFault.after_s
+            after_s = fault_float(key, after_text) if at else OverloadFault.after_s
             if after_s < 0.0:
                 raise ValidationError(f"fault overload={value}: delay must be >= 0")
             fault = OverloadFault(_parse_motor_id(key, motor_text), after_s)
             spec = replace(spec, overloads=spec.overloads + (fault,))
         elif key == "seed":
-            spec = replace(spec, seed=_parse_int(key, value))
+            spec = replace(spec, seed=fault_int(key, value))
         else:
             raise ValidationError(f"unknown fault {key!r} ({FAULT_SPEC_HELP})")
     return spec

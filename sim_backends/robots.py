@@ -6,7 +6,7 @@ import numpy as np
 from rigvid.drivers.descriptions.aloha import bimanual_base_poses, vx300s
 from rigvid.drivers.descriptions.xarm7 import xarm7
 from rigvid.drivers.frames import look_at
-from rigvid.drivers.hal import MonotonicClock, Robot
+from rigvid.drivers.hal import Arm, MonotonicClock, Robot, RobotWithClosers
 from rigvid.sim_backends.devices import SimArm, SimCamera, SimGripper
 from rigvid.sim_backends.scene import ArmPlacement, CameraSpec, ObjectSpec, SceneSpec, TableSpec
 from rigvid.sim_backends.world import LockstepClock, SimWorld
@@ -121,6 +121,25 @@ def demo_box(name: str = "box", pos=(0.45, 0.0, 0.03), half=(0.025, 0.025, 0.03)
 HIL_DRIVER_DEFAULTS = {"latency_timer_ms": 8.0, "stale_after_s": 0.25}
 
 
+def hil_robot(name: str, spec: SceneSpec, world: SimWorld, arm: Arm, backend: object, stop) -> RobotWithClosers:
+    """The robot of one real driver ``arm`` on emulated hardware that moves the scene's first arm in
+    ``world``: the scene's cameras, the monotonic clock; ``close`` disconnects the arm, then runs
+    ``stop`` (the emulator's)."""
+    clock = MonotonicClock()
+    key = spec.arms[0].key
+    return RobotWithClosers(
+        name=name,
+        arms={key: arm},
+        grippers={key: arm.gripper},
+        cameras={c.name: SimCamera(world, c.name, clock) for c in spec.cameras},
+        clock=clock,
+        descriptions={key: arm.description},
+        T_world_base={p.key: np.asarray(p.T_world_base, float) for p in spec.arms},
+        backend=backend,
+        closers=(stop,),
+    )
+
+
 def sim_aloha_hil(realtime: bool = True, scene: SceneSpec | None = None, faults: str = "",
                   full_resolution: bool = False, calibration=None, **driver_options) -> Robot:
     """The real ALOHA driver (drivers/aloha.py) on an in-process Dynamixel bus emulator backed by
@@ -133,7 +152,7 @@ def sim_aloha_hil(realtime: bool = True, scene: SceneSpec | None = None, faults:
     disconnects the driver and stops the emulator. ``calibration`` (a file or an ArmCalibration)
     and ``driver_options`` (:class:`~rigvid.drivers.aloha.AlohaConfig` fields) go to the driver.
     """
-    from rigvid.drivers.aloha import AlohaArm, AlohaRobot, aloha_config, arm_calibration
+    from rigvid.drivers.aloha import AlohaArm, aloha_config, arm_calibration
     from rigvid.sim_backends.dynamixel_bus import DynamixelBusEmulator, parse_fault_spec
     from rigvid.sim_backends.dynamixel_plant import AlohaHil, SimWorldPlant
 
@@ -142,27 +161,12 @@ def sim_aloha_hil(realtime: bool = True, scene: SceneSpec | None = None, faults:
     world = SimWorld(spec, realtime=True)
     plant = SimWorldPlant(world, spec.arms[0].key)
     bus = DynamixelBusEmulator.from_preset("aloha-vx300s", plant=plant, faults=fault_spec).start()
-    clock = MonotonicClock()
     driver_options = {**HIL_DRIVER_DEFAULTS, **driver_options}
-    built = False
     try:
         config = aloha_config(bus.device_path, 1_000_000, arm_calibration(calibration, None, "sim-aloha-hil"),
                               driver_options)
         arm = AlohaArm(config, name="sim-aloha-hil:arm")
-        key = spec.arms[0].key
-        robot = AlohaRobot(
-            name="sim-aloha-hil",
-            arms={key: arm},
-            grippers={key: arm.gripper},
-            cameras={c.name: SimCamera(world, c.name, clock) for c in spec.cameras},
-            clock=clock,
-            descriptions={key: arm.description},
-            T_world_base={p.key: np.asarray(p.T_world_base, float) for p in spec.arms},
-            backend=AlohaHil(world, bus, plant),
-            closers=(bus.stop,),
-        )
-        built = True
-        return robot
-    finally:
-        if not built:
-            bus.stop()
+        return hil_robot("sim-aloha-hil", spec, world, arm, AlohaHil(world, bus, plant), bus.stop)
+    except BaseException:
+        bus.stop()
+        raise

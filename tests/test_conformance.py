@@ -8,6 +8,8 @@ adding a factory; fault tests skip backends without hooks.
 * ``sim-aloha``, ``sim-xarm7``: the MuJoCo stand-in, lockstep (deterministic, fast).
 * ``sim-aloha-hil``: the real ALOHA driver (drivers/aloha.py) on the Dynamixel bus emulator
   backed by the MuJoCo arm, in real time, so its motions are kept to ~1.5 s.
+* ``sim-can-arm``: the CAN actuator driver (drivers/can_arm.py) on emulated MIT-mode actuators
+  (python-can virtual bus) backed by the MuJoCo arm, in real time.
 
 Real-time backends run their emulator in this process, competing with the control loop for
 the CPU (and the GIL) on shared CI machines, so their executive tolerates a longer run of
@@ -121,6 +123,36 @@ class DynamixelBusFaults:
             return not any(motor.torque_enabled for motor in self.bus.motors)
 
 
+class CanBusFaults:
+    """Faults of the CAN actuator emulator behind ``sim-can-arm`` (sim_backends/can_faults.py)."""
+
+    specs = {
+        "lossy-line": "drop=0.02,seed=7",
+        "dead-line": "drop=1",
+        "hardware-error": "overtemp=0x03",
+        "overload": "overload=0x02@0.05",
+    }
+    expected = {
+        "dead-line": r"lost: no reply for \d+ ms",
+        "hardware-error": r"actuator elbow \(CAN id 0x03, DM-J4340\): motor coil over-temperature",
+        "overload": r"actuator shoulder \(CAN id 0x02, DM-J8009\): overload",
+    }
+
+    def __init__(self, robot: Robot):
+        self.robot = robot
+        self.emulator = robot.backend.emulator
+
+    def inject(self, kind: str) -> None:
+        self.emulator.set_faults(self.specs[kind])
+
+    def retries(self) -> int:
+        return self.robot.arm.bus_stats.retries
+
+    def torque_off_everywhere(self) -> bool:
+        with self.emulator.lock:
+            return not any(actuator.enabled for actuator in self.emulator.actuators)
+
+
 class XArmControllerFaults:
     """Faults of the xArm controller emulator behind ``sim-xarm7-hil``, mapped onto the suite's kinds.
 
@@ -175,6 +207,11 @@ def _aloha_hil() -> Backend:
     return Backend("sim-aloha-hil", robot, "arm", realtime=True, faults=DynamixelBusFaults(robot))
 
 
+def _can_arm() -> Backend:
+    robot = registry.create("sim-can-arm")
+    return Backend("sim-can-arm", robot, "arm", realtime=True, faults=CanBusFaults(robot))
+
+
 def _xarm7_hil() -> Backend:
     robot = registry.create("sim-xarm7-hil")
     return Backend("sim-xarm7-hil", robot, "arm", realtime=True, faults=XArmControllerFaults(robot))
@@ -184,6 +221,7 @@ def _xarm7_hil() -> Backend:
 BACKENDS: dict[str, Callable[[], Backend]] = {
     "sim-aloha": _lockstep("sim-aloha"),
     "sim-aloha-hil": _aloha_hil,
+    "sim-can-arm": _can_arm,
     "sim-xarm7": _lockstep("sim-xarm7"),
     "sim-xarm7-hil": _xarm7_hil,
 }

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from rigvid.drivers.errors import RigvidError
 
-_CONNECTION = ("ip", "port", "port_left", "port_right", "calibration")
+_CONNECTION = ("ip", "port", "port_left", "port_right", "calibration", "can_config", "can_channel")
 
 
 def add_robot_arguments(parser, default: str = "sim-xarm7", arm: bool = True) -> None:
@@ -21,6 +21,8 @@ def add_robot_arguments(parser, default: str = "sim-xarm7", arm: bool = True) ->
     parser.add_argument("--port-left", help="hardware: serial device of the left arm (aloha-bimanual)")
     parser.add_argument("--port-right", help="hardware: serial device of the right arm (aloha-bimanual)")
     parser.add_argument("--calibration", help="hardware: the arm's joint calibration file (aloha)")
+    parser.add_argument("--can-config", help="hardware: the CAN arm's actuator config file (can-arm)")
+    parser.add_argument("--can-channel", help="hardware: the CAN channel, overriding the config's, e.g. can1 (can-arm)")
 
 
 def robot_options(args) -> dict:

@@ -41,6 +41,16 @@ def register(sub) -> None:
 
     dynamixel_bus.add_arguments(d)
     d.set_defaults(func=dynamixel_bus.serve)
+    c = ssub.add_parser(
+        "can-bus",
+        help="serve emulated MIT-mode CAN actuators (the MuJoCo arm) on a CAN interface, e.g. vcan0",
+        description="Serve emulated MIT-mode CAN actuators moving the MuJoCo arm on a python-can interface (socketcan "
+        "vcan0 by default); prints INTERFACE CHANNEL as the first line of stdout, then serves until SIGINT/SIGTERM.",
+    )
+    from rigvid.sim_backends import can_bus_cli
+
+    can_bus_cli.add_arguments(c)
+    c.set_defaults(func=can_bus_cli.serve)
     x = ssub.add_parser(
         "xarm-controller",
         help="serve an emulated xArm controller on TCP (the SDK's own ports by default)",
