@@ -1,31 +1,41 @@
 """The imitation front end as stages with artifacts in a run folder.
 
 Stages, in order (each reads only the artifacts of earlier stages, so any stage can be
-re-run alone with :func:`run_stages` ``(run_dir, first=NAME)``):
+re-run alone with :func:`run_stages` ``(run_dir, first=NAME)``). The scene is a
+:class:`~rigvid.skills.scene.SceneSource` (the simulated pour scene, or an RGB-D scene
+folder) and every stage's adapter a recorded choice (:mod:`rigvid.skills.adapters`):
 
 ==========  ==========================================================================
-``video``   video.mp4 (+ .json sidecar), frames.npz, provenance.json (SIMULATED), and
-            ground_truth.npz (sim truth: T_cam_obj, depth, can masks, K, T_world_cam)
-``filter``  verdicts.json (pass-through judge by default: offline)
-``mask``    mask.png: the active object in frame 0 (sim segmentation; or a user mask)
-``depth``   depth.npz: a monocular-like prediction (``distort_depth`` of the rendered
-            depth, float16) and its metric alignment per frame (uint16 mm, as a
-            sensor stores depth); depth.json: diagnostics
-``track``   rollout.json (IcpTracker registered on frame 0 from the mask), track.json
-            (tracker rate, errors against the sim truth)
-``grasp``   grasp.json: the CPU antipodal sampler on frame 0 (sensor depth + mask),
-            restricted to the handle, converted to T_obj_ee; grasp_alternatives.json:
-            the other handle grasps and the model's nominal one
-``plan``    calib.yaml (the scene's true T_base_cam) and plan.json (``build_plan``): the
-            first grasp (grasp.json, then the alternatives; each also with the jaws
-            turned 180 deg) and speed factor whose plan passes the IK dry run
+``video``   video.mp4 (+ .json sidecar), frames.npz (at the scene image's size),
+            provenance.json; the simulated scene also writes ground_truth.npz (sim
+            truth: T_cam_obj, depth, can masks, K, T_world_cam; it is the scene's
+            "sensor" frame 0 and the error reference)
+``filter``  verdicts.json (pass-through judge by default: offline); with a VLM judge and a
+            source that can regenerate (Kling, several video files), up to 5 attempts
+``mask``    mask.png, mask.json: the active object in frame 0 (sim segmentation, the
+            scene's mask.png, a user mask or box, or VLM + Grounding DINO + SAM-2)
+``depth``   depth.npz: the relative prediction (sim: ``distort_depth`` of the rendered
+            depth; else the user's npz or RollingDepth; float16) and its metric
+            alignment to the real first frame (uint16 mm, as a sensor stores depth);
+            depth.json: diagnostics
+``track``   rollout.json (IcpTracker, or FoundationPose, registered on frame 0 from the
+            mask), track.json (tracker rate; errors against the truth when it is known)
+``grasp``   grasp.json: a grasp on frame 0 (sensor depth + mask) as T_obj_ee;
+            grasp_alternatives.json: the other candidates
+``plan``    calib.yaml (the scene's T_base_cam, or --calib) and plan.json
+            (``build_plan``): the first grasp (grasp.json, then the alternatives; each
+            also with the jaws turned 180 deg) and speed factor whose plan passes the IK
+            dry run
 ==========  ==========================================================================
 
-Grasp choice: candidates whose grasp centre lies in the can's handle region (object frame,
-through the tracker's frame-0 pose) are kept, and of those the most top-down approach
-wins (then the highest score); the table plane comes from around the whole can: a handle grasp from above holds the can through the tilt
-and keeps the wrist clear of the body. If the sampler finds none there, the model's
-nominal handle grasp is used and grasp.json says so.
+Grasp choice with task knowledge (the pour can, :meth:`SceneSource.grasp_hint`):
+candidates whose grasp centre lies in the can's handle region (object frame, through the
+tracker's frame-0 pose) are kept, and of those the most top-down approach wins (then the
+highest score); the table plane comes from around the whole can: a handle grasp from above
+holds the can through the tilt and keeps the wrist clear of the body. If the sampler finds
+none there, the model's nominal handle grasp is used and grasp.json says so. Without task
+knowledge (a scene folder) the sampler's (or AnyGrasp's) best grasps on the whole mask are
+used in score order.
 """
 from __future__ import annotations
 
@@ -41,13 +51,11 @@ from scipy import ndimage
 
 from rigvid.drivers.errors import RigvidError, ValidationError
 from rigvid.drivers.frames import invert, make_T, pose_error
-from rigvid.skills.grasp_sampler import GraspConfig
-from rigvid.skills.pour import CAN, PourTask, pour_task
+from rigvid.skills.adapters import Choices, check_choices, default_choices
+from rigvid.skills.pour import CAN
+from rigvid.skills.rgbd import m_to_mm_u16, mm_u16_to_m
+from rigvid.skills.scene import SceneSource, open_scene
 
-#: Sampler settings for the handle crop: the bar is ~2.4 cm across and ~170 pixels in view, so
-#: normals are estimated over 6 mm (the default 12 mm blends its sides into its top) on a
-#: 1.5 mm voxel grid, and two supporting points between the fingers suffice.
-HANDLE_GRASP_CONFIG = GraspConfig(normal_radius_m=0.006, voxel_m=0.0015, min_support=2)
 STAGES = ("video", "filter", "mask", "depth", "track", "grasp", "plan")
 #: The xArm gripper's pad tips lie this far beyond its TCP along the tool z axis (pad centre 12 mm
 #: behind the TCP, pads 50 mm tall); the sampler's grasp origin is between the fingertips.
@@ -59,16 +67,8 @@ PLAN_SPEED_FACTORS = (1.0, 0.6)
 #: A parallel-jaw grasp turned 180 deg about the tool z axis holds the same way; the plan stage
 #: tries it when the sampled orientation cannot be followed (a different wrist configuration).
 JAW_FLIP = np.diag([-1.0, -1.0, 1.0, 1.0])
-
-
-def m_to_mm_u16(depth_m: np.ndarray) -> np.ndarray:
-    """Depth in metres as uint16 millimetres, as an RGB-D sensor stores it (0 = no reading)."""
-    return np.clip(np.rint(np.asarray(depth_m) * 1e3), 0, np.iinfo(np.uint16).max).astype(np.uint16)
-
-
-def mm_u16_to_m(depth_mm: np.ndarray) -> np.ndarray:
-    """uint16 millimetres to float metres."""
-    return np.asarray(depth_mm, dtype=float) * 1e-3
+#: Relative difference of aspect ratios (width / height) up to which a video is resized to the scene image.
+ASPECT_TOLERANCE = 0.01
 
 
 class StageError(RigvidError):
@@ -77,11 +77,20 @@ class StageError(RigvidError):
 
 @dataclass(frozen=True)
 class RunContext:
-    """What every stage knows: the run folder and the task (from task.json)."""
+    """What every stage knows (from task.json): the run folder, the command, the scene and the adapters."""
 
     run_dir: Path
-    task: PourTask
-    user_mask: Path | None = None
+    command: str
+    seed: int
+    scene: SceneSource
+    choices: Choices
+
+    @property
+    def task(self):
+        """The simulated scene's PourTask (the demo executes and checks it)."""
+        if not self.scene.simulated:
+            raise StageError(f"{self.scene.spec} is a scene folder, not a simulated task")
+        return self.scene.task
 
     def path(self, name: str) -> Path:
         return self.run_dir / name
@@ -93,24 +102,40 @@ class RunContext:
         return p
 
 
-def new_run(run_dir: Path, command: str, scene: str = "pour", seed: int = 0, user_mask: Path | None = None) -> RunContext:
-    """Create the run folder and its task.json."""
-    if scene != "pour":
-        raise StageError(f"unknown scene {scene!r}; known: pour")
+def new_run(run_dir: Path, command: str, scene: str | SceneSource = "pour", seed: int = 0, choices: Choices | None = None,
+            last: str = "plan") -> RunContext:
+    """Create the run folder and its task.json; the choices are checked for the stages up to ``last``.
+
+    ``scene``: "pour", a scene folder's path, or a source already opened for ``run_dir``.
+    """
+    run_dir = Path(run_dir)
+    source = open_scene(scene, run_dir, seed) if isinstance(scene, str) else scene
+    if choices is None:
+        choices = default_choices(source.simulated, source.frame0().mask is not None if not source.simulated else False)
+    if last not in STAGES:
+        raise StageError(f"unknown stage {last!r}; stages: {', '.join(STAGES)}")
+    check_choices(choices, source, STAGES[: STAGES.index(last) + 1])
     run_dir.mkdir(parents=True, exist_ok=True)
-    doc = {"scene": scene, "seed": seed, "command": command, "user_mask": str(user_mask) if user_mask else None}
+    doc = {"scene": source.spec, "seed": seed, "command": command, "adapters": choices.to_dict()}
     (run_dir / "task.json").write_text(json.dumps(doc, indent=2))
-    return RunContext(run_dir, pour_task(seed), user_mask)
+    return RunContext(run_dir, command, seed, source, choices)
 
 
 def load_run(run_dir: Path) -> RunContext:
-    """The context of an existing run folder."""
+    """The context of an existing run folder (the adapters recorded at its creation)."""
+    run_dir = Path(run_dir)
     p = run_dir / "task.json"
     if not p.is_file():
         raise StageError(f"{run_dir}: not a run folder (no task.json)")
     doc = json.loads(p.read_text())
-    mask = Path(doc["user_mask"]) if doc.get("user_mask") else None
-    return RunContext(run_dir, pour_task(int(doc["seed"])), mask)
+    scene = open_scene(doc.get("scene", "pour"), run_dir, int(doc["seed"]))
+    if "adapters" in doc:
+        choices = Choices.from_dict(doc["adapters"])
+    else:  # a run folder written before adapters were recorded: the sim defaults and its user mask
+        choices = default_choices(True)
+        if doc.get("user_mask"):
+            choices = dataclasses.replace(choices, mask=dataclasses.replace(choices.mask, source="file", file=doc["user_mask"]))
+    return RunContext(run_dir, doc.get("command", ""), int(doc["seed"]), scene, choices)
 
 
 def _write_json(path: Path, doc: dict) -> Path:
@@ -122,6 +147,16 @@ def _write_json(path: Path, doc: dict) -> Path:
 
 
 def stage_video(ctx: RunContext) -> dict:
+    """The video: the simulated demonstration (with the sim truth), a file, or a Kling generation."""
+    if ctx.choices.video.source == "simulated":
+        return _film_simulated(ctx)
+    from rigvid.skills.adapters import video_source
+
+    video = video_source(ctx.choices.video, ctx.path("generations")).generate(ctx.scene.image(), ctx.command, attempt=1)
+    return _store_video(ctx, video)
+
+
+def _film_simulated(ctx: RunContext) -> dict:
     """Film the simulated demonstration; write the video, its frames and the sim ground truth."""
     from rigvid.skills.sim_demo import SimulatedDemonstration
     from rigvid.skills.video import write_video
@@ -138,48 +173,93 @@ def stage_video(ctx: RunContext) -> dict:
     return {"frames": video.n_frames, "fps": video.fps, "simulated": True}
 
 
+def _store_video(ctx: RunContext, video) -> dict:
+    """Write a loaded or generated video at the scene image's size: video.mp4, frames.npz, provenance.json."""
+    from rigvid.skills.video import write_video
+
+    video = _fit_to_scene(video, ctx.scene.image().shape[:2])
+    write_video(video, ctx.path("video.mp4"))
+    np.savez_compressed(ctx.path("frames.npz"), rgb=video.frames, fps=video.fps)
+    note = "SIMULATED video" if video.simulated else "generated or recorded video"
+    _write_json(ctx.path("provenance.json"), {"simulated": video.simulated, "label": video.label(),
+                                              "source": dict(video.source), "note": note})
+    return {"frames": video.n_frames, "fps": video.fps, "simulated": video.simulated, "label": video.label()}
+
+
+def _fit_to_scene(video, shape_hw: tuple[int, int]):
+    """The video resized to the scene image (the intrinsics are the scene's); refused for another aspect ratio."""
+    import cv2
+
+    from rigvid.skills.video import Video
+
+    H, W = shape_hw
+    if (video.height, video.width) == (H, W):
+        return video
+    if abs((video.width / video.height) / (W / H) - 1.0) > ASPECT_TOLERANCE:
+        raise StageError(f"the video is {video.width}x{video.height} but the scene image is {W}x{H} (another aspect "
+                         "ratio): the scene's intrinsics would not hold; crop the video to the scene's view")
+    frames = np.stack([cv2.resize(f, (W, H), interpolation=cv2.INTER_AREA) for f in video.frames])
+    source = {**video.source, "resized_from": [video.width, video.height]}
+    return Video(frames=frames, fps=video.fps, source=source, simulated=video.simulated)
+
+
 def _video(ctx: RunContext):
     from rigvid.skills.video import Video
 
     with np.load(ctx.need("frames.npz")) as f:
-        return Video(frames=f["rgb"], fps=float(f["fps"]), source={"loader": "frames.npz"}, simulated=True)
+        frames, fps = f["rgb"], float(f["fps"])
+    simulated = bool(json.loads(ctx.need("provenance.json").read_text()).get("simulated", True))
+    return Video(frames=frames, fps=fps, source={"loader": "frames.npz"}, simulated=simulated)
 
 
 def stage_filter(ctx: RunContext, judge=None) -> dict:
-    """Judge the video (pass-through by default: offline); write verdicts.json."""
-    from rigvid.skills.vlm_filter import PassThroughJudge, generate_filtered
+    """Judge the video; on No regenerate (up to max_attempts) when the source can; write verdicts.json.
+
+    Attempt 1 is the stored video; a later attempt that is kept replaces the video artifacts.
+    """
+    from rigvid.skills.adapters import can_regenerate, video_judge, video_source
+    from rigvid.skills.vlm_filter import generate_filtered
 
     video = _video(ctx)
+    choice = ctx.choices.video
+    regenerate = video_source(choice, ctx.path("generations")) if can_regenerate(choice) else None
 
-    class _Stored:
+    class _StoredFirst:
         def generate(self, image_rgb, command, attempt):
-            return video
+            return video if attempt == 1 else regenerate.generate(image_rgb, command, attempt)
 
-    result = generate_filtered(_Stored(), judge or PassThroughJudge(), video.frames[0], ctx.task.command, max_attempts=1)
+    judge = judge or video_judge(ctx.choices.filter)
+    attempts = ctx.choices.filter.max_attempts if regenerate is not None else 1
+    image = video.frames[0] if ctx.scene.simulated else ctx.scene.image()
+    command = ctx.task.command if ctx.scene.simulated else ctx.command
+    result = generate_filtered(_StoredFirst(), judge, image, command, max_attempts=attempts)
+    if result.attempt > 1:
+        _store_video(ctx, result.video)
     _write_json(ctx.path("verdicts.json"), result.to_dict())
     return {"passed": result.passed, "summary": result.summary()}
 
 
 def stage_mask(ctx: RunContext) -> dict:
-    """The active object's mask in frame 0: the user's mask if given, else the sim segmentation."""
+    """The active object's mask in frame 0: the sim segmentation, the scene's mask.png, a user mask or box, or the models."""
     import cv2
 
-    if ctx.user_mask is not None:
-        from rigvid.skills.active_object import UserMask
+    from rigvid.skills.adapters import object_finder
 
-        with np.load(ctx.need("frames.npz")) as f:
-            frame0 = f["rgb"][0]
-        found = UserMask.from_png(ctx.user_mask).find(frame0, ctx.task.command)  # checks the size against the video
-        mask, source = found.mask, str(ctx.user_mask)
+    finder = object_finder(ctx.choices.mask, ctx.scene, ctx.choices.filter)
+    if finder is None:
+        mask = ctx.scene.frame0().mask
+        doc = {"source": "simulator segmentation (ground truth)", "object": CAN}
     else:
-        with np.load(ctx.need("ground_truth.npz")) as gt:
-            mask = gt["masks"][0]
-        source = "simulator segmentation (ground truth)"
+        found = finder.find(ctx.scene.image(), ctx.command)  # checks the size against the scene image
+        mask = found.mask
+        prov = dict(found.provenance)
+        doc = {"source": prov.get("source") or prov.get("method"), **found.to_dict()}
+        doc["object"] = CAN if ctx.scene.simulated else found.name
     if not mask.any():
         raise StageError("the active-object mask is empty")
     cv2.imwrite(str(ctx.path("mask.png")), mask.astype(np.uint8) * 255)
-    _write_json(ctx.path("mask.json"), {"source": source, "object": CAN, "pixels": int(mask.sum())})
-    return {"pixels": int(mask.sum()), "source": source}
+    _write_json(ctx.path("mask.json"), {**doc, "pixels": int(mask.sum())})
+    return {"pixels": int(mask.sum()), "source": doc["source"]}
 
 
 def _mask(ctx: RunContext) -> np.ndarray:
@@ -188,53 +268,105 @@ def _mask(ctx: RunContext) -> np.ndarray:
     return cv2.imread(str(ctx.need("mask.png")), cv2.IMREAD_GRAYSCALE) > 127
 
 
+def _predict_depth(ctx: RunContext, rng: np.random.Generator, n_frames: int, shape_hw: tuple[int, int]):
+    """(relative depth (N, H, W), its fit space, description) from the chosen depth model."""
+    d = ctx.choices.depth
+    if d.model == "simulated":
+        from rigvid.skills.depth_align import distort_depth
+
+        pred, params = distort_depth(ctx.scene.truth(with_depth=True).depth_m, rng)
+        return pred, "depth", {
+            "model": "distort_depth (scale/shift, 1 % / 5 mm flicker, 2 mm noise) of the rendered depth: monocular-like, SIMULATED",
+            "true_scale": params.scale, "true_shift": params.shift}
+    if d.model == "file":
+        from rigvid.skills.depth_file import read_video_depth
+
+        pred, space = read_video_depth(d.file, n_frames, shape_hw, d.space)
+        return pred, space, {"model": f"user's monocular video depth {d.file}"}
+    from rigvid.skills.adapters import depth_estimator
+    from rigvid.skills.rolling_depth import fit_space
+
+    rel = depth_estimator(d).estimate(_video(ctx).frames)
+    return rel.depth, d.space or fit_space(rel.kind), {"model": f"RollingDepth {d.checkpoint}"}
+
+
 def stage_depth(ctx: RunContext) -> dict:
-    """Monocular-like depth (distorted sim depth) made metric per frame against the real first frame."""
-    from rigvid.skills.depth_align import align_robust, distort_depth
+    """The video's relative depth made metric per frame against the scene's real first-frame depth."""
+    from rigvid.skills.depth_align import align_robust
 
     mask = _mask(ctx)
-    with np.load(ctx.need("ground_truth.npz")) as gt:
-        true_depth, masks = gt["depth_m"].astype(float), gt["masks"]
-    rng = np.random.default_rng(1000 + ctx.task.seed)
-    pred, params = distort_depth(true_depth, rng)
-    real0 = true_depth[0]  # the RGB-D sensor's first frame
-    static = ~ndimage.binary_dilation(mask, iterations=15) & (real0 > 0)
-    fits = [align_robust(pred[k], real0, static, rng, max_points=DEPTH_FIT_POINTS) for k in range(len(pred))]
+    with np.load(ctx.need("frames.npz")) as f:
+        n, h, w = f["rgb"].shape[:3]
+    rng = np.random.default_rng(1000 + ctx.seed)
+    pred, space, info = _predict_depth(ctx, rng, n, (h, w))
+    real0 = ctx.scene.frame0().depth_m  # the RGB-D sensor's first frame
+    if real0.shape != pred.shape[1:]:
+        raise StageError(f"the scene's depth is {real0.shape[1]}x{real0.shape[0]}, the video {w}x{h}")
+    if ctx.choices.depth.fit == "object":
+        region = ndimage.binary_erosion(mask, iterations=2) & (real0 > 0)
+        fit = align_robust(pred[0], real0, region, rng, space=space, max_points=DEPTH_FIT_POINTS)
+        fits = [fit] * len(pred)
+        how = f"one RANSAC fit of frame 0 over the eroded object mask ({space} space), applied to every frame"
+    else:
+        static = ~ndimage.binary_dilation(mask, iterations=15) & (real0 > 0)
+        fits = [align_robust(pred[k], real0, static, rng, space=space, max_points=DEPTH_FIT_POINTS) for k in range(len(pred))]
+        how = f"per-frame RANSAC fit to the real first frame over the static scene ({DEPTH_FIT_POINTS} random pixels)"
+        how += "" if space == "depth" else f", {space} space"
     aligned = np.stack([f.apply(pred[k]) for k, f in enumerate(fits)])
-    obj = mask & (true_depth[0] > 0)
-    rel0 = float(np.median(np.abs(aligned[0][obj] - true_depth[0][obj]) / true_depth[0][obj]))
-    rels = []
-    for k in range(len(aligned)):
-        m = masks[k] & (true_depth[k] > 0) & (aligned[k] > 0)
-        if m.any():
-            rels.append(float(np.median(np.abs(aligned[k][m] - true_depth[k][m]) / true_depth[k][m])))
     np.savez(ctx.path("depth.npz"), pred=pred.astype(np.float16), aligned_mm=m_to_mm_u16(aligned),
              real0_m=real0.astype(np.float32))
-    diag = {
-        "model": "distort_depth (scale/shift, 1 % / 5 mm flicker, 2 mm noise) of the rendered depth: monocular-like, SIMULATED",
-        "alignment": f"per-frame RANSAC fit to the real first frame over the static scene ({DEPTH_FIT_POINTS} random pixels)",
-        "true_scale": params.scale, "true_shift": params.shift,
-        "object_rel_err_frame0": rel0,
-        "object_rel_err_median": float(np.median(rels)), "object_rel_err_max": float(np.max(rels)),
-        "fits": [{"scale": f.scale, "shift": f.shift, "inliers": f.inlier_fraction, "rms_m": f.residual_rms_m} for f in fits[:3]],
-    }
+    diag = {"model": info.pop("model"), "alignment": how, **info, **_depth_errors(ctx, mask, real0, aligned),
+            "fits": [{"scale": f.scale, "shift": f.shift, "inliers": f.inlier_fraction, "rms_m": f.residual_rms_m}
+                     for f in fits[:3]]}
     _write_json(ctx.path("depth.json"), diag)
-    return {"object_rel_err_median": diag["object_rel_err_median"], "object_rel_err_max": diag["object_rel_err_max"]}
+    keys = ("object_rel_err_median", "object_rel_err_max", "object_rel_err_frame0")
+    return {k: diag[k] for k in keys if k in diag} or {"fit_rms_m_frame0": fits[0].residual_rms_m}
+
+
+def _depth_errors(ctx: RunContext, mask: np.ndarray, real0: np.ndarray, aligned: np.ndarray) -> dict:
+    """Relative depth error on the object: frame 0 against the real depth; every frame against the truth if known."""
+    obj = mask & (real0 > 0)
+    out = {"object_rel_err_frame0": float(np.median(np.abs(aligned[0][obj] - real0[obj]) / real0[obj]))}
+    truth = ctx.scene.truth(with_depth=True)
+    if truth is None or truth.depth_m is None or truth.masks is None or len(truth.depth_m) != len(aligned):
+        return out
+    rels = []
+    for k in range(len(aligned)):
+        m = truth.masks[k] & (truth.depth_m[k] > 0) & (aligned[k] > 0)
+        if m.any():
+            rels.append(float(np.median(np.abs(aligned[k][m] - truth.depth_m[k][m]) / truth.depth_m[k][m])))
+    if rels:
+        out.update(object_rel_err_median=float(np.median(rels)), object_rel_err_max=float(np.max(rels)))
+    return out
+
+
+def _object_mesh(ctx: RunContext):
+    """The tracked object's mesh: --mesh FILE, else the scene's; StageError when there is none."""
+    from rigvid.skills.adapters import mesh_scale
+    from rigvid.skills.scene import load_mesh
+
+    t = ctx.choices.track
+    mesh = load_mesh(t.mesh, mesh_scale(t)) if t.mesh else ctx.scene.mesh()
+    if mesh is None:
+        raise StageError(f"track: the tracker needs the object's mesh (metres): put mesh.obj, mesh.ply or mesh.stl into "
+                         f"{ctx.scene.spec} or give --mesh FILE")
+    return mesh
 
 
 def stage_track(ctx: RunContext, progress: Callable[[int, int], None] | None = None) -> dict:
-    """IcpTracker on the aligned depth: register on frame 0 from the mask, track the rest; rollout.json."""
+    """The pose tracker on the aligned depth: register on frame 0 from the mask, track the rest; rollout.json."""
     from rigvid.runtime.trajectory.rollout import CameraIntrinsics, ObjectInfo, PoseRollout, write_rollout
-    from rigvid.skills.objects import part_mesh
-    from rigvid.skills.tracker import IcpConfig, IcpTracker
+    from rigvid.skills.adapters import pose_tracker
 
     mask = _mask(ctx)
     video = _video(ctx)
     with np.load(ctx.need("depth.npz")) as d:
         depth = mm_u16_to_m(d["aligned_mm"])
-    with np.load(ctx.need("ground_truth.npz")) as gt:
-        K, T_true = gt["K"], gt["T_cam_obj"]
-    tracker = IcpTracker(part_mesh(ctx.task.can.model), IcpConfig(seed=ctx.task.seed))
+    K = ctx.scene.intrinsics()
+    t = ctx.choices.track
+    mesh_file = Path(t.mesh) if t.mesh else ctx.scene.mesh_file(ctx.run_dir)
+    tracker = pose_tracker(t, _object_mesh(ctx) if t.tracker == "icp" else None, mesh_file, ctx.seed,
+                           ctx.path("foundationpose"))
     t0 = time.perf_counter()
     first = tracker.register(video.frames[0], depth[0], mask, K)
     t_reg = time.perf_counter() - t0
@@ -252,126 +384,132 @@ def stage_track(ctx: RunContext, progress: Callable[[int, int], None] | None = N
             progress(k + 1, n)
     hz = (n - 1) / max(time.perf_counter() - t1, 1e-9)
     poses = np.array(poses)
-    errs = np.array([pose_error(T_true[k], poses[k]) for k in range(n)])
     h, w = depth.shape[1:]
+    names = {"icp": "IcpTracker (CPU ICP on aligned monocular-like depth)", "foundationpose": "FoundationPose"}
     rollout = PoseRollout(
         T_cam_obj=poses, fps=video.fps, valid=np.array(valid), score=np.array(scores),
-        camera=CameraIntrinsics(K=K, width=w, height=h), object_info=ObjectInfo(name=CAN),
-        provenance={"video": "SIMULATED demonstration", "tracker": "IcpTracker (CPU ICP on aligned monocular-like depth)"},
+        camera=CameraIntrinsics(K=K, width=w, height=h), object_info=ObjectInfo(name=_object_name(ctx)),
+        provenance={"video": "SIMULATED demonstration" if ctx.scene.simulated else video.label(),
+                    "tracker": names[t.tracker]},
     )
     write_rollout(rollout, ctx.path("rollout.json"))
-    summary = {
-        "frames": n, "valid_frames": int(np.sum(valid)), "tracker_hz": float(hz), "register_s": float(t_reg),
-        "trans_err_mm_rms": float(np.sqrt(np.mean(errs[:, 0] ** 2)) * 1e3), "trans_err_mm_max": float(errs[:, 0].max() * 1e3),
-        "rot_err_deg_rms": float(np.degrees(np.sqrt(np.mean(errs[:, 1] ** 2)))), "rot_err_deg_max": float(np.degrees(errs[:, 1].max())),
-    }
+    summary = {"frames": n, "valid_frames": int(np.sum(valid)), "tracker_hz": float(hz), "register_s": float(t_reg),
+               **_pose_errors(ctx, poses)}
     _write_json(ctx.path("track.json"), summary)
     return summary
 
 
-def _table_plane(depth0: np.ndarray, mask: np.ndarray, K: np.ndarray, rng: np.random.Generator):
-    """The table around the whole object (RANSAC on the depth outside its dilated mask, within 15 cm)."""
-    from rigvid.skills.grasp_sampler import fit_plane_ransac
-    from rigvid.skills.rgbd import back_project
-
-    obj = back_project(np.where(mask, depth0, 0.0), K, stride=2)
-    outside = back_project(depth0, K, mask=~ndimage.binary_dilation(mask, iterations=10), stride=2)
-    centroid = obj.mean(axis=0)
-    radius = float(np.max(np.linalg.norm(obj - centroid, axis=1)))
-    plane, _ = fit_plane_ransac(outside[np.linalg.norm(outside - centroid, axis=1) < radius + 0.15], rng)
-    return plane
+def _object_name(ctx: RunContext) -> str:
+    if ctx.scene.simulated:
+        return CAN
+    doc = json.loads(ctx.need("mask.json").read_text())
+    return str(doc.get("object") or "object")
 
 
-def _handle_grasp(ctx: RunContext, T_cam_obj0: np.ndarray, depth0: np.ndarray, mask: np.ndarray, K: np.ndarray):
-    """(T_cam_ee of the handle grasps, best first; info); an empty list when the sampler has none there."""
-    from rigvid.skills.grasp_sampler import GraspError, grasps_from_rgbd
-    from rigvid.skills.rgbd import back_project
-
-    lo, hi = ctx.task.can.handle_region_obj
-    v, u = np.nonzero(mask & (depth0 > 0))
-    P = back_project(np.where(mask, depth0, 0.0), K)
-    P_obj = (P - T_cam_obj0[:3, 3]) @ T_cam_obj0[:3, :3]
-    inside = np.all((P_obj >= lo) & (P_obj <= hi), axis=1)
-    handle = np.zeros_like(mask)
-    handle[v[inside], u[inside]] = True
-    handle = ndimage.binary_dilation(handle, iterations=2) & mask
-    if handle.sum() < 20:
-        return [], {"reason": f"only {int(handle.sum())} handle pixels in view"}
-    rng = np.random.default_rng(ctx.task.seed)
-    try:
-        cands, _ = grasps_from_rgbd(depth0, handle, K, rng, table=_table_plane(depth0, mask, K, rng),
-                                    config=HANDLE_GRASP_CONFIG)
-    except GraspError as exc:
-        return [], {"reason": str(exc)}
-    margin = np.array([0.01, 0.01, 0.01])
-    good = []
-    for c in cands:
-        o = invert(T_cam_obj0) @ c.T_cam_ee
-        centre = 0.5 * (c.contacts[0] + c.contacts[1])
-        c_obj = (centre - T_cam_obj0[:3, 3]) @ T_cam_obj0[:3, :3]
-        if np.all(c_obj >= lo - margin) and np.all(c_obj <= hi + margin) and o[2, 2] < -0.7:
-            good.append(c)
-    if not good:
-        return [], {"reason": f"{len(cands)} candidates, none on the handle from above"}
-    good.sort(key=lambda c: (round(-(invert(T_cam_obj0) @ c.T_cam_ee)[2, 2], 2), c.score), reverse=True)
-    best = good[0]
-    return [c.T_cam_ee for c in good], {"candidates": len(cands), "on_handle": len(good), "score": best.score,
-                                        "approach_cos": best.approach_cos, "width_m": best.width_m}
+def _pose_errors(ctx: RunContext, poses: np.ndarray) -> dict:
+    """Rollout errors against the known poses (the sim's, or a folder's truth.npz); empty when unknown."""
+    truth = ctx.scene.truth()
+    if truth is None or len(truth.T_cam_obj) != len(poses):
+        return {}
+    errs = np.array([pose_error(truth.T_cam_obj[k], poses[k]) for k in range(len(poses))])
+    return {
+        "trans_err_mm_rms": float(np.sqrt(np.mean(errs[:, 0] ** 2)) * 1e3), "trans_err_mm_max": float(errs[:, 0].max() * 1e3),
+        "rot_err_deg_rms": float(np.degrees(np.sqrt(np.mean(errs[:, 1] ** 2)))), "rot_err_deg_max": float(np.degrees(errs[:, 1].max())),
+    }
 
 
 def stage_grasp(ctx: RunContext) -> dict:
-    """A handle grasp from the CPU sampler on frame 0, as T_obj_ee (the robot's TCP in the object frame)."""
+    """A grasp on frame 0 (sensor depth + mask) as T_obj_ee (the robot's TCP in the object frame).
+
+    With the scene's task knowledge (the pour can's handle) the grasps are restricted to its
+    region, with the model's nominal grasp as the fallback; otherwise the best on the whole mask.
+    """
     from rigvid.runtime.trajectory.grasp import Grasp, write_grasp
     from rigvid.runtime.trajectory.rollout import read_rollout
+    from rigvid.skills.frame0_grasp import frame0_grasps, hinted_grasps
 
     mask = _mask(ctx)
     rollout = read_rollout(ctx.need("rollout.json"))
-    with np.load(ctx.need("ground_truth.npz")) as gt:
-        depth0, K = gt["depth_m"][0].astype(float), gt["K"]
+    frame = ctx.scene.frame0()
+    depth0, K = frame.depth_m, frame.K
     T_cam_obj0 = rollout.T_cam_obj[0]
-    sampled, info = _handle_grasp(ctx, T_cam_obj0, depth0, mask, K)
     to_tcp = make_T(t=(0.0, 0.0, -FINGERTIP_BEYOND_TCP_M))
-    ranked = [invert(T_cam_obj0) @ T @ to_tcp for T in sampled]
-    nominal = ctx.task.can.T_obj_handle_grasp
-    if ranked:
-        source = "CPU antipodal sampler on frame 0, handle region, most top-down"
+    hint = ctx.scene.grasp_hint()
+    if hint is not None:
+        sampled, info = hinted_grasps(hint, T_cam_obj0, depth0, mask, K, ctx.seed)
+        ranked = [invert(T_cam_obj0) @ T @ to_tcp for T in sampled]
+        if ranked:
+            source = f"CPU antipodal sampler on frame 0, {hint.name} region, most top-down"
+        else:
+            ranked = [hint.T_obj_nominal]
+            source = f"FALLBACK: the object model's nominal {hint.name} grasp (sampler found none on the {hint.name})"
+        alternatives = ranked[1:] + ([hint.T_obj_nominal] if sampled else [])
+        note = f"the last is the model's nominal {hint.name} grasp"
     else:
-        ranked = [nominal]
-        source = "FALLBACK: the can model's nominal handle grasp (sampler found none on the handle)"
+        cands, info = frame0_grasps(ctx.choices.grasp, ctx.scene.image(), depth0, mask, K, ctx.seed)
+        if not cands:
+            raise StageError(f"grasp: {info['sampler']} found no grasp on the masked object; check the mask and the "
+                             "depth around it (grasp_sampler's GraspConfig), or try --grasp anygrasp")
+        ranked = [invert(T_cam_obj0) @ c.T_cam_ee @ to_tcp for c in cands]
+        source = f"{info['sampler']} on frame 0 within the mask, best score"
+        info.update(score=cands[0].score, approach_cos=cands[0].approach_cos, width_m=cands[0].width_m)
+        alternatives = ranked[1:]
+        note = "best score first"
     grasp = Grasp(T_obj_ee=ranked[0], approach_m=0.10, metadata={"source": source, **info})
     write_grasp(ctx.path("grasp.json"), grasp)
-    alternatives = ranked[1:] + ([nominal] if sampled else [])
     _write_json(ctx.path("grasp_alternatives.json"), {
-        "note": "T_obj_ee of the other handle grasps, in order; the plan stage tries them when grasp.json cannot be "
-                "followed; the last is the model's nominal handle grasp",
+        "note": "T_obj_ee of the other grasps, in order; the plan stage tries them when grasp.json cannot be "
+                f"followed; {note}",
         "T_obj_ee": [T.tolist() for T in alternatives]})
-    dt, _ = pose_error(nominal, ranked[0])
+    if hint is None:
+        return {"source": source, "alternatives": len(alternatives), **info}
+    dt, _ = pose_error(hint.T_obj_nominal, ranked[0])
     return {"source": source, "offset_from_nominal_mm": float(dt * 1e3), "alternatives": len(alternatives), **info}
 
 
+def _calibration(ctx: RunContext):
+    """T_base_cam: --calib FILE, else the scene's; an eye-to-hand calibration is required."""
+    from rigvid.calibration.calib_file import read_calibration
+
+    calib = read_calibration(ctx.choices.plan.calib) if ctx.choices.plan.calib else ctx.scene.calibration()
+    if calib is None:
+        raise StageError(f"plan: needs the camera's pose in the robot base (T_base_cam): put calib.yaml into "
+                         f"{ctx.scene.spec} or give --calib FILE (`rigvid calibrate handeye` writes it)")
+    if calib.T_base_cam is None:
+        raise StageError("plan: the calibration is eye-in-hand (T_ee_cam); imitation needs a camera fixed beside the "
+                         "robot (T_base_cam, eye-to-hand), as in the paper")
+    return calib
+
+
+def _robot(ctx: RunContext):
+    """The robot description: the simulated scene's, else --robot NAME (default sim-xarm7's)."""
+    from rigvid.skills.adapters import DEFAULT_ROBOT
+
+    desc = ctx.scene.robot()
+    if desc is not None:
+        return desc
+    from rigvid.runtime.commands.plan import description_for
+
+    return description_for(ctx.choices.plan.robot or DEFAULT_ROBOT)
+
+
 def stage_plan(ctx: RunContext) -> dict:
-    """calib.yaml from the scene's true camera pose, then plan.json by build_plan."""
-    from rigvid.calibration.calib_file import EYE_TO_HAND, CalibrationFile, write_calibration
-    from rigvid.calibration.camera_file import Camera
+    """calib.yaml (the scene's or the user's T_base_cam), then plan.json by build_plan."""
+    from rigvid.calibration.calib_file import write_calibration
     from rigvid.runtime.planner import PlanOptions, build_plan
     from rigvid.runtime.safety_config import load_safety_config
     from rigvid.runtime.trajectory.grasp import read_grasp
     from rigvid.runtime.trajectory.plan import write_plan
     from rigvid.runtime.trajectory.rollout import read_rollout
 
-    scene = ctx.task.scene()
-    placement = scene.arms[0]
-    cam = scene.cameras[0]
-    T_base_cam = invert(placement.T_world_base) @ cam.T_world_cam
-    intr = cam.intrinsics
-    write_calibration(ctx.path("calib.yaml"), CalibrationFile(
-        mode=EYE_TO_HAND, T=T_base_cam, camera=Camera(K=intr.K, dist=np.zeros(5), width=intr.width, height=intr.height),
-        metadata={"source": "simulator ground truth (pour scene side camera)"}))
+    calib = _calibration(ctx)
+    write_calibration(ctx.path("calib.yaml"), calib)
+    T_base_cam = calib.T_base_cam
     rollout = read_rollout(ctx.need("rollout.json"))
     grasp = read_grasp(ctx.need("grasp.json"))
-    desc = placement.description
-    safety = load_safety_config(desc)
-    provenance = {"run_dir": str(ctx.run_dir), "scene": "pour", "seed": ctx.task.seed}
+    desc = _robot(ctx)
+    safety = load_safety_config(desc, ctx.choices.plan.safety)
+    provenance = {"run_dir": str(ctx.run_dir), "scene": ctx.scene.spec, "seed": ctx.seed}
     alt_path = ctx.path("grasp_alternatives.json")
     alternatives = json.loads(alt_path.read_text())["T_obj_ee"] if alt_path.is_file() else []
     grasps = [("grasp.json", grasp.T_obj_ee)] + [(f"alternative {i + 1}", np.array(T)) for i, T in enumerate(alternatives)]
@@ -388,7 +526,8 @@ def stage_plan(ctx: RunContext) -> dict:
                     continue
                 write_plan(plan, ctx.path("plan.json"))
                 return {"duration_s": plan.duration, "time_scale": report.time_scale, "limited_by": report.limited_by,
-                        "grasp": which, "jaws": jaws, "speed_factor": speed, "rejected": errors, "warnings": report.warnings}
+                        "grasp": which, "jaws": jaws, "speed_factor": speed, "rejected": errors, "warnings": report.warnings,
+                        "robot": desc.name}
     raise StageError("no feasible plan: " + "; ".join(errors))
 
 

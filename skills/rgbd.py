@@ -109,6 +109,16 @@ def read_sample_scene(folder: str | Path) -> RgbdFrame:
     return RgbdFrame(rgb=rgb, depth_m=depth, mask=mask, K=read_intrinsics(folder / K_FILE))
 
 
+def m_to_mm_u16(depth_m: np.ndarray) -> np.ndarray:
+    """Depth in metres as uint16 millimetres, as an RGB-D sensor stores it (0 = no reading)."""
+    return np.clip(np.rint(np.asarray(depth_m) * 1e3), 0, np.iinfo(np.uint16).max).astype(np.uint16)
+
+
+def mm_u16_to_m(depth_mm: np.ndarray) -> np.ndarray:
+    """uint16 millimetres to float metres."""
+    return np.asarray(depth_mm, dtype=float) * 1e-3
+
+
 def valid_depth(depth_m: np.ndarray) -> np.ndarray:
     """Boolean image of pixels with a measurement (finite and > 0)."""
     return np.isfinite(depth_m) & (depth_m > 0)

@@ -1,0 +1,218 @@
+"""Where the imitation stages get the scene from: the simulated pour scene or an RGB-D scene folder.
+
+A :class:`SceneSource` gives what the paper's inputs are — the first frame's RGB, its real
+(sensor) depth and intrinsics — plus what later stages need: the active-object mask if the
+scene has one, the object's mesh (the tracker), the camera calibration (the plan) and the
+robot. :class:`SimPourScene` answers from the simulator (its "sensor" depth is the rendered
+depth of the demonstration's first frame, read from the run folder's ground_truth.npz, so
+the video stage must run first); :class:`FolderScene` from a folder the user recorded
+(``rigvid.skills.scene_folder``).
+
+Two answers exist only where they are known: :meth:`SceneSource.truth` (object poses, depth
+and masks of the video's frames; the simulator's, or a folder's optional truth.npz) is used
+for error reports and never as input; :meth:`SceneSource.grasp_hint` is task knowledge (the
+pour task's handle region and nominal grasp), absent for a generic scene.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Protocol
+
+import numpy as np
+
+from rigvid.drivers.errors import RigvidError, ValidationError
+from rigvid.skills.grasp_sampler import GraspConfig
+from rigvid.skills.rgbd import RgbdFrame
+from rigvid.skills.scene_folder import SceneFolder, SceneTruth, read_scene_folder, read_truth
+
+SIM_SCENES = ("pour",)
+#: Sampler settings for the pour can's handle crop: the bar is ~2.4 cm across and ~170 pixels in view, so
+#: normals are estimated over 6 mm (the default 12 mm blends its sides into its top) on a
+#: 1.5 mm voxel grid, and two supporting points between the fingers suffice.
+HANDLE_GRASP_CONFIG = GraspConfig(normal_radius_m=0.006, voxel_m=0.0015, min_support=2)
+
+
+class SceneError(RigvidError):
+    """The scene cannot give what a stage asks for (not yet rendered, not in the folder, ...)."""
+
+
+@dataclass(frozen=True)
+class GraspHint:
+    """Task knowledge for the grasp: keep grasps whose centre lies in a box of the object frame."""
+
+    name: str
+    region_obj: tuple[np.ndarray, np.ndarray]  # (lo, hi) corners, metres, object frame
+    T_obj_nominal: np.ndarray  # the fallback grasp (TCP in the object frame)
+    config: GraspConfig
+
+
+class SceneSource(Protocol):
+    """The scene of a run (see the module docstring); ``spec`` is what task.json records."""
+
+    spec: str
+    simulated: bool
+
+    def image(self) -> np.ndarray:
+        """Frame-0 RGB, uint8 (H, W, 3)."""
+
+    def intrinsics(self) -> np.ndarray:
+        """K (3, 3) of the scene's camera, pixels."""
+
+    def frame0(self) -> RgbdFrame:
+        """Frame-0 RGB, real depth (m), mask (or None) and K."""
+
+    def mesh(self):
+        """The object's mesh (Open3D mesh or (vertices, triangles), metres), or None."""
+
+    def mesh_file(self, run_dir: Path) -> Path | None:
+        """The mesh as a file (for adapters that load files), or None."""
+
+    def calibration(self):
+        """The camera's CalibrationFile (T_base_cam), or None."""
+
+    def robot(self):
+        """The scene's robot description, or None (the user chooses)."""
+
+    def truth(self, with_depth: bool = False) -> SceneTruth | None:
+        """Known poses (and with_depth: depth and masks) of the video's frames, or None."""
+
+    def grasp_hint(self) -> GraspHint | None:
+        """Task knowledge for the grasp, or None."""
+
+
+class SimPourScene:
+    """The simulated pour scene of one seed; frame-0 data from the run folder's ground_truth.npz."""
+
+    simulated = True
+
+    def __init__(self, task, run_dir: Path):
+        self.task = task
+        self.spec = "pour"
+        self._gt_path = Path(run_dir) / "ground_truth.npz"
+        self._frames_path = Path(run_dir) / "frames.npz"
+        self._cache: dict[tuple[str, str, int], np.ndarray] = {}
+
+    def _load(self, path: Path, *keys: str) -> list[np.ndarray]:
+        """Arrays of a run-folder npz, read once per version of the file (the depth stage asks three times)."""
+        if not path.is_file():
+            raise SceneError(f"{path}: missing; run the video stage first (the simulated scene is rendered there)")
+        version = path.stat().st_mtime_ns
+        missing = [k for k in keys if (str(path), k, version) not in self._cache]
+        if missing:
+            self._cache = {key: a for key, a in self._cache.items() if key[2] == version or key[0] != str(path)}
+            with np.load(path) as f:
+                for k in missing:
+                    self._cache[(str(path), k, version)] = f[k]
+        return [self._cache[(str(path), k, version)] for k in keys]
+
+    def image(self) -> np.ndarray:
+        return self._load(self._frames_path, "rgb")[0][0]
+
+    def intrinsics(self) -> np.ndarray:
+        return self._load(self._gt_path, "K")[0]
+
+    def frame0(self) -> RgbdFrame:
+        depth, masks, K = self._load(self._gt_path, "depth_m", "masks", "K")
+        return RgbdFrame(rgb=self.image(), depth_m=depth[0].astype(float), mask=masks[0], K=K)
+
+    def mesh(self):
+        from rigvid.skills.objects import part_mesh
+
+        return part_mesh(self.task.can.model)
+
+    def mesh_file(self, run_dir: Path) -> Path:
+        from rigvid.skills.o3d import open3d
+
+        path = Path(run_dir) / "object_mesh.ply"
+        open3d().io.write_triangle_mesh(str(path), self.mesh())
+        return path
+
+    def calibration(self):
+        from rigvid.calibration.calib_file import EYE_TO_HAND, CalibrationFile
+        from rigvid.calibration.camera_file import Camera
+        from rigvid.drivers.frames import invert
+
+        scene = self.task.scene()
+        cam = scene.cameras[0]
+        intr = cam.intrinsics
+        return CalibrationFile(
+            mode=EYE_TO_HAND, T=invert(scene.arms[0].T_world_base) @ cam.T_world_cam,
+            camera=Camera(K=intr.K, dist=np.zeros(5), width=intr.width, height=intr.height),
+            metadata={"source": "simulator ground truth (pour scene side camera)"})
+
+    def robot(self):
+        return self.task.scene().arms[0].description
+
+    def truth(self, with_depth: bool = False) -> SceneTruth:
+        if not with_depth:
+            return SceneTruth(self._load(self._gt_path, "T_cam_obj")[0])
+        T, depth, masks = self._load(self._gt_path, "T_cam_obj", "depth_m", "masks")
+        return SceneTruth(T, depth.astype(float), masks)
+
+    def grasp_hint(self) -> GraspHint:
+        can = self.task.can
+        return GraspHint("handle", can.handle_region_obj, can.T_obj_handle_grasp, HANDLE_GRASP_CONFIG)
+
+
+class FolderScene:
+    """A scene folder the user recorded (see ``rigvid.skills.scene_folder``)."""
+
+    simulated = False
+
+    def __init__(self, folder: SceneFolder):
+        self.folder = folder
+        self.spec = str(folder.path)
+
+    def image(self) -> np.ndarray:
+        return self.folder.frame.rgb
+
+    def intrinsics(self) -> np.ndarray:
+        return self.folder.frame.K
+
+    def frame0(self) -> RgbdFrame:
+        return self.folder.frame
+
+    def mesh(self):
+        return load_mesh(self.folder.mesh_file) if self.folder.mesh_file else None
+
+    def mesh_file(self, run_dir: Path) -> Path | None:
+        return self.folder.mesh_file
+
+    def calibration(self):
+        from rigvid.calibration.calib_file import read_calibration
+
+        return read_calibration(self.folder.calib_file) if self.folder.calib_file else None
+
+    def robot(self):
+        return None
+
+    def truth(self, with_depth: bool = False) -> SceneTruth | None:
+        return read_truth(self.folder.truth_file) if self.folder.truth_file else None
+
+    def grasp_hint(self) -> None:
+        return None
+
+
+def load_mesh(path: Path, scale_to_m: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+    """(vertices in metres, triangles) of a mesh file; ValidationError naming the file."""
+    from rigvid.skills.foundationpose import load_mesh_arrays_m
+
+    path = Path(path)
+    if not path.is_file():
+        raise ValidationError(f"mesh file {path}: not found")
+    return load_mesh_arrays_m(path, scale_to_m)
+
+
+def open_scene(spec: str, run_dir: Path, seed: int = 0) -> SceneSource:
+    """The scene named by ``spec``: a simulated scene ("pour") or the path of a scene folder."""
+    if spec in SIM_SCENES:
+        from rigvid.skills.pour import pour_task
+
+        return SimPourScene(pour_task(seed), run_dir)
+    path = Path(spec)
+    if not path.is_dir():
+        raise ValidationError(
+            f"scene {spec!r}: neither a simulated scene ({', '.join(SIM_SCENES)}) nor a scene folder "
+            "(start_img.png, depth.raw, cam_K.txt; docs/formats.md)")
+    return FolderScene(read_scene_folder(path))
