@@ -200,6 +200,14 @@ class Robot:
     def close(self) -> None:
         for arm in self.arms.values():
             arm.disconnect()
+        self.close_cameras()
+
+    def close_cameras(self) -> None:
+        """Release the cameras that hold resources (a renderer, a device)."""
+        for camera in self.cameras.values():
+            close = getattr(camera, "close", None)
+            if close is not None:
+                close()
 
 
 @dataclass
@@ -216,7 +224,7 @@ class RobotWithClosers(Robot):
                 arm.disconnect()
             except RigvidError as exc:
                 errors.append(str(exc))
-        for closer in self.closers:
+        for closer in (*self.closers, self.close_cameras):
             try:
                 closer()
             except (RigvidError, RuntimeError, OSError) as exc:

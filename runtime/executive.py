@@ -12,6 +12,7 @@ Activities and states::
 
     IDLE ──move_joints──▶ MOVING ──(done)──▶ IDLE
     IDLE ──execute──────▶ EXECUTING ──(end of path, settled)──▶ IDLE
+    IDLE ──execute(backtrack=True)──▶ BACKTRACKING (a path like any other, shown as a recovery) ──▶ IDLE
     IDLE ──stream───────▶ MOVING (toward streamed targets; stale stream ▶ HOLDING)
     MOVING/EXECUTING ──pause──▶ PAUSED ──resume──▶ MOVING/EXECUTING
     PAUSED ──step(s)──▶ MOVING/EXECUTING for s seconds ──▶ PAUSED
@@ -35,6 +36,7 @@ import collections
 import enum
 import gc
 import queue
+import sys
 import threading
 from dataclasses import dataclass, field
 
@@ -56,6 +58,7 @@ class State(str, enum.Enum):
     IDLE = "idle"
     MOVING = "moving"
     EXECUTING = "executing"
+    BACKTRACKING = "backtracking"
     PAUSED = "paused"
     HOLDING = "holding"
     PROTECTIVE_STOP = "protective_stop"
@@ -64,7 +67,9 @@ class State(str, enum.Enum):
 
 
 _STOPS = (State.PROTECTIVE_STOP, State.FAULT, State.ESTOP)
-_MOTION = (State.MOVING, State.EXECUTING)
+#: The interpreter's thread switch interval while a loop runs (s).
+SWITCH_INTERVAL_S = 0.0005
+_MOTION = (State.MOVING, State.EXECUTING, State.BACKTRACKING)
 
 
 @dataclass(frozen=True)
@@ -191,6 +196,7 @@ class Executive:
         self._q_cmd_prev, self._dq_cmd, self._ddq_cmd, self._q_ref = np.zeros(n), np.zeros(n), np.zeros(n), np.zeros(n)
         self.speed = 1.0  # operator's override
         self._path: PosePath | None = None
+        self._path_state = State.EXECUTING  # or BACKTRACKING: the state of the current path while it moves
         self._settle_t = 0.0
         self._q_posture = description.home_q.copy()
         self._ik_status = IKStatus.OK
@@ -215,11 +221,15 @@ class Executive:
         self._check_joint_target(q_target)
         self._commands.put(("move", q_target))
 
-    def execute(self, path: PosePath, require_tracker: bool = False) -> None:
-        """Follow a tool path; with ``require_tracker`` the path holds whenever tracked poses go stale."""
+    def execute(self, path: PosePath, require_tracker: bool = False, backtrack: bool = False) -> None:
+        """Follow a tool path; with ``require_tracker`` the path holds whenever tracked poses go stale.
+
+        ``backtrack`` marks a recovery move back along an executed path: the state is then
+        BACKTRACKING instead of EXECUTING; everything else is the same.
+        """
         if abs(path.dt - self.period) > 1e-9:
             raise RigvidError(f"path sampled every {path.dt * 1e3:.3f} ms, the loop runs every {self.period * 1e3:.3f} ms")
-        self._commands.put(("path", (path, require_tracker)))
+        self._commands.put(("path", (path, require_tracker, backtrack)))
 
     def stream(self, q_target) -> None:
         """Stream a joint target (jogging, teleoperation); it must be refreshed within stream_timeout_s."""
@@ -230,6 +240,11 @@ class Executive:
     def tracker_update(self, t: float) -> None:
         """A fresh tracked object pose arrived (closed-loop watchdog heartbeat), at clock time t."""
         self._commands.put(("tracker", float(t)))
+
+    def object_observed(self, t: float, pose7, confidence: float, valid: bool) -> None:
+        """A tracked object pose T_base_obj = [x, y, z, qx, qy, qz, qw] captured at clock time t: logged;
+        a valid one is also the closed loop's heartbeat."""
+        self._commands.put(("object", (float(t), [float(v) for v in pose7], float(confidence), bool(valid))))
 
     def pause(self) -> None:
         self._commands.put(("pause", None))
@@ -270,6 +285,10 @@ class Executive:
         # collector's full passes from scanning it, which would stall a tick for milliseconds.
         gc.collect()
         gc.freeze()
+        # A thread that wakes up waits for the interpreter lock until the running thread yields it, by
+        # default every 5 ms: longer than a 4 ms period. Ask busy threads (a live tracker) to yield sooner.
+        self._switch_interval = sys.getswitchinterval()
+        sys.setswitchinterval(min(self._switch_interval, SWITCH_INTERVAL_S))
         self._thread = threading.Thread(target=self._thread_main, name="rigvid-executive", daemon=True)
         self._thread.start()
 
@@ -279,6 +298,7 @@ class Executive:
             self._thread.join(timeout)
             self._thread = None
             gc.unfreeze()
+            sys.setswitchinterval(self._switch_interval)
 
     def _thread_main(self) -> None:
         from rigvid.runtime.realtime import control_cpu, make_current_thread_realtime
@@ -449,7 +469,8 @@ class Executive:
 
     def _tick_path(self) -> None:
         cfg, path, timer = self.config, self._path, self.timer
-        want = self.speed if self.state == State.EXECUTING else 0.0
+        moving = self.state == self._path_state
+        want = self.speed if moving else 0.0
         if want != timer.target:
             timer.set_rate(want)
         timer.update()
@@ -459,12 +480,12 @@ class Executive:
         self._ik_status = self.ik.step(self.q_cmd, self._target, self._q_posture)
         self.q_cmd += self.ik.dq
         self._record_tracking(path, tau)
-        if timer.sigma <= 1e-9 and self.state != State.EXECUTING:
+        if timer.sigma <= 1e-9 and not moving:
             if np.max(np.abs(self.ik.dq)) < cfg.rest_speed * self.period:
                 self.q_hold[:] = self.q_cmd
                 self._came_to_rest()
             return
-        if tau >= path.duration and self.state == State.EXECUTING:
+        if tau >= path.duration and moving:
             self._settle_t += self.period
             dpos, drot = self._tool_error(self.q_cmd, self._target)
             pos_tol, rot_tol, v_tol = cfg.settle_tolerance
@@ -474,7 +495,7 @@ class Executive:
                 self._finish(f"path done{'' if settled else ' (settle timeout)'}: {self.tracking.summary()}")
 
     def _record_tracking(self, path: PosePath, tau: float) -> None:
-        if self.state != State.EXECUTING:
+        if self.state != self._path_state:
             return
         # The state measured now answers to the command of the previous tick, which aimed at the
         # reference for this instant (one tick of lookahead): compare at the same time.
@@ -509,7 +530,7 @@ class Executive:
             self._transition(State.HOLDING, f"watchdog: no fresh target for {now - self._stream_t:.2f} s; holding")
         if self._require_tracker and self.activity == "path":
             stale = now - self._tracker_t > self.config.tracker_timeout_s
-            if stale and self.state == State.EXECUTING:
+            if stale and self.state == self._path_state:
                 self._transition(State.HOLDING, f"watchdog: tracked object pose is stale ({now - self._tracker_t:.2f} s old); holding")
             elif not stale and self.state == State.HOLDING and self._message.startswith("watchdog: tracked"):
                 self._continue_activity("tracker fresh again: resuming")
@@ -546,7 +567,7 @@ class Executive:
         self._transition(State.MOVING, "streaming targets")
 
     def _on_path(self, arg) -> None:
-        path, require_tracker = arg
+        path, require_tracker, backtrack = arg
         if not self._accepting("execute a path"):
             return
         dpos, drot = self._tool_error(self.q_cmd, pin.SE3(path.R[0], path.p[0]))
@@ -562,10 +583,19 @@ class Executive:
         self.ik.reset()
         self.tracking = TrackingError()
         self.activity = "path"
-        self._transition(State.EXECUTING, f"execute a {path.duration:.2f} s path")
+        self._path_state = State.BACKTRACKING if backtrack else State.EXECUTING
+        what = "backtrack along" if backtrack else "execute"
+        self._transition(self._path_state, f"{what} a {path.duration:.2f} s path")
 
     def _on_tracker(self, t: float) -> None:
         self._tracker_t = max(self._tracker_t, t)
+
+    def _on_object(self, arg) -> None:
+        t, pose7, confidence, valid = arg
+        if valid:
+            self._tracker_t = max(self._tracker_t, t)
+        if self.log is not None:
+            self.log.record_object(t, pose7, confidence if valid else 0.0)
 
     def _on_pause(self, _) -> None:
         if self.state in _MOTION or (self.state == State.HOLDING and self.activity is not None):
@@ -664,7 +694,7 @@ class Executive:
             self._transition(State.MOVING, note)
         else:
             self._settle_t = 0.0
-            self._transition(State.EXECUTING, note)
+            self._transition(self._path_state, note)
 
     def _begin_stop(self) -> None:
         if self.activity in ("move", "stream"):

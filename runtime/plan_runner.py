@@ -9,10 +9,11 @@ from rigvid.runtime.trajectory.path import spline_path
 from rigvid.runtime.trajectory.plan import GripperStep, PathStep, Plan
 
 
-def run_plan(plan: Plan, ex: Executive, gripper, realtime: bool, speed: float = 1.0, on_start=None) -> dict:
+def run_plan(plan: Plan, ex: Executive, gripper, realtime: bool, speed: float = 1.0, on_start=None, on_step=None) -> dict:
     """Run every step; return duration, per-step and overall tracking error, and how it ended.
 
-    ``on_start(ex)`` is called when the first step begins (after the joint move to q_start).
+    ``on_start(ex)`` is called when the first step begins (after the joint move to q_start),
+    ``on_step(name, ex)`` at the start of every step.
     """
     ex.set_speed(speed)
     ex.move_joints(plan.q_start)
@@ -25,6 +26,8 @@ def run_plan(plan: Plan, ex: Executive, gripper, realtime: bool, speed: float = 
     per_step = {}
     total = TrackingError()
     for step in plan.steps:
+        if on_step is not None:
+            on_step(step.name, ex)
         if isinstance(step, PathStep):
             ex.execute(spline_path(step.t, step.T, ex.period))
             finished = wait_done(ex, realtime, timeout_s=step.duration / speed + 30.0)

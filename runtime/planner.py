@@ -266,36 +266,63 @@ def _time_scale(T: np.ndarray, fps: float, dt: float, cart: CartesianLimits, opt
 
 def _dry_run_steps(steps, description, limits, q0, ik_cfg, dt, safety) -> dict:
     """Follow every path step from q0 on the model; errors, joint speed ratios and monitored-link checks."""
+    paths = [(step.name, spline_path(step.t, step.T, dt), step) for step in steps if isinstance(step, PathStep)]
+    return _dry_run_paths(paths, description, limits, q0, ik_cfg, dt, safety)
+
+
+def _dry_run_paths(paths, description, limits, q0, ik_cfg, dt, safety) -> dict:
+    """Follow (name, PosePath, PathStep or None) in turn from q0; samples are reported in the step's own samples."""
     model = description.pinocchio_model
     data = model.createData()
     link_ids = [model.getFrameId(name) for name in safety.monitored_links]
     q = np.array(q0, dtype=float)
     out = {"max_pos_err": 0.0, "max_rot_err": 0.0, "worst_step": None, "worst_sample": 0, "speed_ratio": 0.0, "follow_speed_ratio": 0.0}
-    for step in steps:
-        if not isinstance(step, PathStep):
-            continue
-        path = spline_path(step.t, step.T, dt)
+    for name, path, step in paths:
         r = dry_run(model, description.tcp_frame, limits, path, q, ik_cfg)
         if r.max_pos_err > out["max_pos_err"]:
-            sample = int(round(r.worst_index * dt / max(step.duration, 1e-9) * (len(step.t) - 1)))
-            out.update(max_pos_err=r.max_pos_err, worst_step=step.name, worst_sample=min(sample, len(step.t) - 1))
+            if step is not None:
+                sample = int(round(r.worst_index * dt / max(step.duration, 1e-9) * (len(step.t) - 1)))
+                sample = min(sample, len(step.t) - 1)
+            else:
+                sample = int(r.worst_index)
+            out.update(max_pos_err=r.max_pos_err, worst_step=name, worst_sample=sample)
         out["max_rot_err"] = max(out["max_rot_err"], r.max_rot_err)
         speeds = np.abs(np.diff(np.vstack([q, r.q]), axis=0)) / dt
         ratio = float(np.max(speeds / limits.v_max)) if len(speeds) else 0.0
         out["speed_ratio"] = max(out["speed_ratio"], ratio)
-        if step.name == "follow":
+        if name == "follow":
             out["follow_speed_ratio"] = ratio
         for k in range(0, len(r.q), 5):
             pin.framesForwardKinematics(model, data, r.q[k])
-            for fid, name in zip(link_ids, safety.monitored_links):
+            for fid, link in zip(link_ids, safety.monitored_links):
                 p = data.oMf[fid].translation
                 if p[2] < safety.table_z + safety.table_clearance or any(b.contains(p) for b in safety.keep_out):
                     raise ValidationError(
-                        f"step {step.name!r}: link {name} would reach {np.round(p, 3).tolist()} m (below the table plane "
+                        f"step {name!r}: link {link} would reach {np.round(p, 3).tolist()} m (below the table plane "
                         f"+ clearance or inside a keep-out box) at t = {k * dt:.2f} s"
                     )
         q = r.q_final
     return out
+
+
+def check_paths(paths: list[tuple[str, PosePath]], description: RobotDescription, safety: SafetyConfig, q0: np.ndarray,
+                options: PlanOptions = PlanOptions()) -> dict:
+    """Validate tool paths to be run in turn from q0 (a re-planned remainder): workspace, reach, joint speed, links."""
+    limits = safety.joint_limits(description.limits)
+    for name, path in paths:
+        poses = np.tile(np.eye(4), (path.n, 1, 1))
+        poses[:, :3, :3], poses[:, :3, 3] = path.R, path.p
+        _check_workspace(poses, safety, f"step {name!r} sample")
+    dt = 1.0 / description.control_rate_hz
+    result = _dry_run_paths([(n, p, None) for n, p in paths], description, limits, q0, IKConfig(), dt, safety)
+    if result["max_pos_err"] > options.reach_tolerance[0] or result["max_rot_err"] > options.reach_tolerance[1]:
+        raise ValidationError(
+            f"step {result['worst_step']!r} sample {result['worst_sample']} cannot be followed within the joint limits "
+            f"({result['max_pos_err'] * 1e3:.1f} mm / {np.degrees(result['max_rot_err']):.1f} deg off)"
+        )
+    if result["speed_ratio"] > 1.0 + 1e-6:
+        raise ValidationError(f"the paths need joints {result['speed_ratio']:.2f}x faster than their limits")
+    return result
 
 
 def check_plan(plan: Plan, description: RobotDescription, safety: SafetyConfig, options: PlanOptions = PlanOptions()) -> dict:

@@ -6,9 +6,7 @@ import time
 
 from rigvid.drivers import registry
 from rigvid.drivers.errors import RigvidError
-from rigvid.runtime.executive import Executive, ExecutiveConfig, State
-
-_MOTION = (State.MOVING, State.EXECUTING)
+from rigvid.runtime.executive import _MOTION, Executive, ExecutiveConfig, State
 
 
 @contextlib.contextmanager

@@ -1,6 +1,9 @@
 """The HAL protocols (drivers/hal.py) implemented on a :class:`SimWorld`."""
 from __future__ import annotations
 
+import concurrent.futures
+import weakref
+
 import mujoco
 import numpy as np
 
@@ -106,18 +109,27 @@ class SimGripper:
         )
 
 
+#: A camera read steps physics itself only when nothing else has for this long (s).
+SYNC_LAG_S = 0.05
+
+
 class SimCamera:
     """Offscreen RGB-D rendering of a scene camera. Depth is z-depth in metres (0 where nothing is seen).
 
     Rendering uses its own MjData, filled from a snapshot of the world, so a slow
-    render never holds the physics lock.
+    render never holds the physics lock. An OpenGL context belongs to one thread, so the
+    camera renders on a thread of its own and any thread may call :meth:`read` (the
+    closed loop's capture thread does, after the main thread's first frame); the renderer
+    is released on that thread too, on :meth:`close` or when the camera is collected.
     """
 
     def __init__(self, world: SimWorld, name: str, clock: Clock):
         self.world, self.name, self.clock = world, name, clock
         self.spec = world.index.cameras[name]
         self._data = mujoco.MjData(world.model)
-        self._renderer: mujoco.Renderer | None = None
+        self._slot = _RendererSlot()
+        self._render_thread = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix=f"rigvid-camera-{name}")
+        self._finalizer = weakref.finalize(self, _release_renderer, self._render_thread, self._slot)
 
     @property
     def intrinsics(self) -> CameraIntrinsics:
@@ -127,16 +139,21 @@ class SimCamera:
     def T_world_cam(self) -> np.ndarray:
         return self.spec.T_world_cam.copy()
 
-    def _ensure_renderer(self) -> mujoco.Renderer:
-        if self._renderer is None:
-            self._renderer = mujoco.Renderer(self.world.model, height=self.spec.height, width=self.spec.width)
-        return self._renderer
-
     def read(self) -> RGBDFrame:
-        self.world.sync()
+        if not self._finalizer.alive:
+            raise RigvidError(f"camera {self.name!r} is closed")
+        return self._render_thread.submit(self._read).result()
+
+    def close(self) -> None:
+        self._finalizer()
+
+    def _read(self) -> RGBDFrame:
+        # Physics is kept current by the arm's loop; stepping it from this (lower-priority) thread would
+        # hold the world's lock where a preempted render thread could keep the loop waiting for it.
+        self.world.sync(max_lag_s=SYNC_LAG_S)
         t = self.clock.now()
         self.world.snapshot(self._data)
-        renderer = self._ensure_renderer()
+        renderer = self._slot.get(self.world.model, self.spec.height, self.spec.width)
         renderer.disable_depth_rendering()
         renderer.update_scene(self._data, camera=self.name)
         rgb = renderer.render().copy()
@@ -148,7 +165,28 @@ class SimCamera:
         depth[depth >= 0.999 * far] = 0.0  # background: no reading, as on a real sensor
         return RGBDFrame(rgb=rgb, depth=depth, t=t)
 
+
+class _RendererSlot:
+    """The camera's renderer, created and closed on the render thread only."""
+
+    def __init__(self):
+        self.renderer: mujoco.Renderer | None = None
+
+    def get(self, model, height: int, width: int) -> mujoco.Renderer:
+        if self.renderer is None:
+            self.renderer = mujoco.Renderer(model, height=height, width=width)
+        return self.renderer
+
     def close(self) -> None:
-        if self._renderer is not None:
-            self._renderer.close()
-            self._renderer = None
+        if self.renderer is not None:
+            self.renderer.close()
+            self.renderer = None
+
+
+def _release_renderer(pool: concurrent.futures.ThreadPoolExecutor, slot: _RendererSlot) -> None:
+    """Close the renderer on its own thread, then let the thread go (at interpreter exit: nothing to do)."""
+    try:
+        pool.submit(slot.close).result(timeout=5.0)
+    except (RuntimeError, concurrent.futures.TimeoutError):
+        pass
+    pool.shutdown(wait=False)

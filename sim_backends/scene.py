@@ -405,6 +405,9 @@ def _add_environment(spec: mujoco.MjSpec, scene: SceneSpec) -> None:
     spec.option.integrator = mujoco.mjtIntegrator.mjINT_IMPLICITFAST
     spec.option.cone = mujoco.mjtCone.mjCONE_ELLIPTIC
     spec.option.impratio = 10.0  # stiffer friction constraints: what grasping needs
+    # Soft contacts let a held object creep under a sustained load (a tilted can turned ~14 deg in
+    # the grasp over a pour); the noslip post-solver removes that creep at little cost.
+    spec.option.noslip_iterations = 5
     spec.visual.global_.offwidth = max([c.width for c in scene.cameras] + [1280])
     spec.visual.global_.offheight = max([c.height for c in scene.cameras] + [720])
     spec.visual.map.znear = 0.01  # as a fraction of the model extent; keeps near objects in view

@@ -65,11 +65,13 @@ class SimWorld:
             if n > 0:
                 mujoco.mj_step(self.model, self.data, nstep=n)
 
-    def sync(self) -> None:
-        """Real-time mode: catch physics up with the monotonic clock (no-op in lockstep)."""
+    def sync(self, max_lag_s: float = 0.0) -> None:
+        """Real-time mode: catch physics up with the monotonic clock (no-op in lockstep), if it lags by more than max_lag_s."""
         if not self.realtime:
             return
         target = time.monotonic() - self._rt_origin
+        if target - self.data.time <= max_lag_s:
+            return
         with self.lock:
             if target - self.data.time > MAX_CATCH_UP_S:
                 self.data.time = target - MAX_CATCH_UP_S

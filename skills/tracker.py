@@ -306,14 +306,18 @@ class IcpTracker:
         return TrackResult(best_T, float(best_score), bool(ok), n_points=len(observed),
                            reason="" if ok else f"registration score {best_score:.2f} below {self.config.min_score}")
 
-    def track(self, rgb: np.ndarray, depth_m: np.ndarray, K: np.ndarray) -> TrackResult:
-        """One ICP step from the constant-velocity prediction (see the module docstring)."""
+    def track(self, rgb: np.ndarray, depth_m: np.ndarray, K: np.ndarray, T_pred: np.ndarray | None = None) -> TrackResult:
+        """One ICP step from a prediction: the caller's ``T_pred`` (e.g. an object held by a moving
+        robot: where the tool took it), else constant velocity (see the module docstring)."""
         st = self._state
         if st.T_curr is None:
             return TrackResult(np.eye(4), 0.0, False, reason="not registered (or registration failed)")
         cfg = self.config
         depth_m = np.asarray(depth_m, dtype=float)
-        T_pred = predict_constant_velocity(st.T_prev, st.T_curr)
+        if T_pred is None:
+            T_pred = predict_constant_velocity(st.T_prev, st.T_curr)
+        else:
+            T_pred = np.asarray(T_pred, dtype=float)
         roi = self.raycaster.roi(K, T_pred, depth_m.shape, cfg.roi_margin_px, cfg.stride)
         if roi is None:
             return self._lost(T_pred, "object predicted out of view")

@@ -9,6 +9,7 @@ from __future__ import annotations
 import json
 
 import numpy as np
+import pinocchio as pin
 import pytest
 
 from rigvid.drivers.frames import pose_error
@@ -37,6 +38,7 @@ def test_demo_succeeds_with_the_required_summary(demo_run):
         assert key in summary
     assert summary["rollout_trans_err_mm"] <= 5.0 and summary["rollout_rot_err_deg"] <= 3.0
     assert summary["tracker_hz"] >= 30.0
+    assert summary["closed_loop"] is True and summary["deviations_detected"] == 0  # no spurious recovery
     assert (run_dir / "execution_strip.png").stat().st_size > 0
     for name in ("video.mp4", "verdicts.json", "mask.png", "depth.npz", "rollout.json", "grasp.json", "calib.yaml", "plan.json"):
         assert (run_dir / name).is_file(), name
@@ -85,3 +87,74 @@ def test_a_stage_without_its_inputs_says_which_is_missing(tmp_path):
     with pytest.raises(StageError, match="frames.npz"):
         run_stages(ctx, first="filter", last="filter")
     assert STAGES[0] == "video" and STAGES[-1] == "plan"
+
+
+def _recovered(run: dict, action: str) -> bool:
+    kinds = [e["kind"] for e in run["events"]]
+    return "deviation" in kinds and kinds.index("deviation") < kinds.index(action) < kinds.index("resume")
+
+
+@pytest.mark.slow
+def test_a_push_on_the_arm_is_detected_backtracked_and_the_pour_still_succeeds(demo_run):
+    from rigvid.skills.demo_execution import execute_demo
+
+    _, _, run_dir = demo_run
+    out = execute_demo(run_dir, load_run(run_dir).task, perturb="push", seed=0)
+    run = out["run"]
+    assert out["perturbations"][0]["kind"] == "push" and out["perturbations"][0]["peak_displacement_mm"] >= 50
+    assert run["ok"] and out["check"].success, run["message"]
+    assert run["backtracks"] >= 1 and _recovered(run, "backtrack")
+    assert run["detection_latency_frames_max"] <= 2
+
+
+@pytest.mark.slow
+def test_a_twist_in_the_grasp_is_detected_realigned_and_the_pour_still_succeeds(demo_run):
+    from rigvid.skills.demo_execution import execute_demo
+
+    _, _, run_dir = demo_run
+    out = execute_demo(run_dir, load_run(run_dir).task, perturb="twist", seed=0)
+    run = out["run"]
+    assert abs(out["perturbations"][0]["angle_deg"]) >= 25
+    assert run["ok"] and out["check"].success, run["message"]
+    assert run["realignments"] >= 1 and _recovered(run, "realign")
+    assert run["recoveries"][0]["restored_fraction"] >= 0.5
+    assert run["detection_latency_frames_max"] <= 2
+
+
+@pytest.mark.slow
+def test_run_with_live_tracking_logs_every_pose(demo_run, tmp_path, capsys):
+    from rigvid.runtime.exec_log import read_log
+
+    _, _, run_dir = demo_run
+    log = tmp_path / "run.mcap"
+    code = main(["run", str(run_dir / "plan.json"), "--robot", "sim-xarm7", "--scene", "pour", "--seed", "0",
+                 "--track", "side", "--lockstep", "--json", "--log", str(log)])
+    report = json.loads(capsys.readouterr().out)
+    assert code == 0 and report["ok"] and report["deviations_detected"] == 0
+    contents = read_log(log)
+    # every frame tracked while the loop ran (the last one or two can arrive after its last tick)
+    assert report["tracker"]["frames"] - 3 <= len(contents.objects) <= report["tracker"]["frames"]
+    assert len(contents.objects) >= 100
+    assert min(o.confidence for o in contents.objects) > 0.5
+
+
+@pytest.mark.parametrize("extra, message", [
+    (["--track", "side"], "needs the object's mesh"),
+    (["--mesh", "can.ply"], "mesh file can.ply: not found"),
+    (["--track", "nope", "--scene", "pour"], "--track nope: the robot's cameras are"),
+])
+def test_run_refuses_an_incomplete_closed_loop_before_moving(tmp_path, extra, message, capsys):
+    from rigvid.drivers.registry import entry
+    from rigvid.runtime.trajectory.plan import PathStep, Plan, write_plan
+
+    desc = entry("sim-xarm7").load_descriptions()["arm"]
+    model = desc.pinocchio_model
+    data = model.createData()
+    pin.framesForwardKinematics(model, data, desc.home_q)
+    T = data.oMf[model.getFrameId(desc.tcp_frame)].homogeneous
+    plan = tmp_path / "plan.json"
+    write_plan(Plan(robot=desc.name, tcp_frame=desc.tcp_frame, q_start=desc.home_q, steps=(PathStep("stay", np.array([0.0, 0.5]), np.stack([T, T])),),
+                    T_obj_ee=np.eye(4), T_base_cam=np.eye(4)), plan)
+    code = main(["run", str(plan), "--robot", "sim-xarm7", "--lockstep", *extra])
+    assert code != 0
+    assert message in capsys.readouterr().err

@@ -32,7 +32,8 @@ def register(sub) -> None:
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=plan_command)
 
-    r = sub.add_parser("run", help="execute a plan on a robot", description="Re-validate PLAN for the robot, then execute it through the executive (open loop).")
+    r = sub.add_parser("run", help="execute a plan on a robot", description="Re-validate PLAN for the robot, then execute it through the executive: open loop, "
+                       "or with --track CAMERA closed loop (live object tracking, deviation detection, recovery).")
     r.add_argument("plan", type=Path, metavar="PLAN")
     add_robot_arguments(r)
     r.add_argument("--speed", type=float, default=1.0, help="speed override in (0, 1] (default 1)")
@@ -45,6 +46,12 @@ def register(sub) -> None:
         "stale-state, nan-reference, overrun",
     )
     r.add_argument("--log", type=Path, help="execution log (MCAP) to write (default: rigvid-logs/run-<UTC time>.mcap)")
+    r.add_argument("--track", metavar="CAMERA", help="closed loop: track the object live in this camera's frames, detect "
+                   "deviations from the plan and recover (backtrack / re-align); needs --mesh or --scene")
+    r.add_argument("--mesh", type=Path, help="the tracked object's mesh (.ply, .obj, .stl; metres, the rollout's object frame)")
+    r.add_argument("--scene", choices=("pour",), help="sim only: run in a task scene instead of the robot's bare one "
+                   "(with --track, the scene's object is tracked)")
+    r.add_argument("--seed", type=int, default=0, help="seed of the --scene (default 0; use the plan's)")
     r.add_argument("--json", action="store_true")
     r.set_defaults(func=run_command)
 
@@ -148,6 +155,9 @@ def run_command(args) -> int:
     # Validate before the control loop starts: heavy work beside a running loop would compete with it for the GIL.
     check_plan(plan, descriptions[key], load_safety_config(descriptions[key], args.safety))
     options = robot_options(args)
+    task, mesh = _scene_and_mesh(args)
+    if task is not None:
+        options["scene"] = task.scene()
     with executive_session(args.robot, realtime=realtime, arm=key, log_path=log_path, log_metadata=metadata, **options) as (robot, ex):
 
         def start_injection(executive):
@@ -156,7 +166,10 @@ def run_command(args) -> int:
                 injector = FaultInjector(injection, robot.arms[key], robot.backend, executive.clock.now())
                 executive._tick_hook = injector
 
-        report = run_plan(plan, ex, robot.grippers.get(key), realtime, args.speed, on_start=start_injection)
+        if args.track:
+            report = _run_closed_loop(plan, robot, ex, key, args.track, mesh, realtime, args.speed, start_injection)
+        else:
+            report = run_plan(plan, ex, robot.grippers.get(key), realtime, args.speed, on_start=start_injection)
         if injector is not None:
             hold_for(ex, realtime, 1.5)  # let the stop complete and watch the arm stay at rest
             report["injection"] = injector.report(ex)
@@ -174,6 +187,56 @@ def run_command(args) -> int:
     if not report["ok"] and not args.json:
         raise RigvidError(f"the run ended {report['state']}: {report['message']}")
     return 0 if report["ok"] else 1
+
+
+def _scene_and_mesh(args):
+    """(the --scene task or None, the tracked object's mesh or None), checked before anything opens."""
+    from rigvid.drivers import registry
+
+    task = mesh = None
+    if args.scene is not None:
+        if registry.entry(args.robot).kind != "sim":
+            raise RigvidError(f"--scene is for simulated robots only; {args.robot} is real hardware")
+        from rigvid.skills.pour import pour_task
+
+        task = pour_task(args.seed)
+    if args.mesh is not None:
+        from rigvid.skills.scene import load_mesh
+
+        mesh = load_mesh(args.mesh)
+    elif task is not None:
+        from rigvid.skills.objects import part_mesh
+
+        mesh = part_mesh(task.can.model)
+    if args.track and mesh is None:
+        raise RigvidError("--track needs the object's mesh: --mesh FILE (or --scene for a simulated task)")
+    if not args.track and args.mesh is not None:
+        raise RigvidError("--mesh is only used with --track CAMERA")
+    return task, mesh
+
+
+def _run_closed_loop(plan, robot, ex, key, camera_name, mesh, realtime, speed, on_start) -> dict:
+    """Closed loop: in real time the tracker runs in a child process (see runtime/live_tracking.py)."""
+    from rigvid.runtime.closed_loop import ClosedLoopRunner
+    from rigvid.runtime.live_tracking import LockstepFrames, TrackerProcess, TrackerSpec
+    from rigvid.skills.tracker import mesh_arrays
+
+    if camera_name not in robot.cameras:
+        raise RigvidError(f"--track {camera_name}: the robot's cameras are {', '.join(robot.cameras) or '(none)'}")
+    camera = robot.cameras[camera_name]
+    V, F = mesh_arrays(mesh)
+    spec = TrackerSpec(V, F, camera.intrinsics.K, plan.T_base_cam, ex.description)
+    first = [True]
+
+    def on_step(name, executive):
+        if first[0]:
+            first[0] = False
+            on_start(executive)
+
+    frames = TrackerProcess(ex, camera, spec) if realtime else LockstepFrames(ex, camera, spec.build())
+    with frames:
+        runner = ClosedLoopRunner(plan, ex, robot.grippers.get(key), frames, ex.supervisor.safety, realtime, on_step=on_step)
+        return runner.run(speed)
 
 
 def plot_command(args) -> int:

@@ -116,6 +116,74 @@ def linear_path(T_start: np.ndarray, T_goal: np.ndarray, dt: float, limits: Cart
     return PosePath(positions, rotations, dt)
 
 
+#: Path-parameter limits of a retrace (plan seconds per second, /s, /s^2): at most the plan's own speed.
+RETRACE_RATE = (0.6, 1.5, 8.0)
+
+
+def retrace_path(path: PosePath, t_from: float, t_to: float, dt: float, rate: tuple[float, float, float] = RETRACE_RATE) -> PosePath:
+    """Go back (or forward) along ``path`` from plan time t_from to t_to, at rest at both ends.
+
+    The path parameter follows a jerk-limited ruckig profile whose rate never exceeds
+    ``rate[0]`` of the plan's own timing, so the retrace stays within the limits the plan
+    was validated for (speeds scale with the rate, accelerations with its square plus the
+    parameter's own acceleration, both smaller than at rate 1).
+    """
+    t_from = min(max(t_from, 0.0), path.duration)
+    t_to = min(max(t_to, 0.0), path.duration)
+    if abs(t_to - t_from) < 1e-9:
+        T = path.at(t_from)
+        return PosePath(T.translation[None].copy(), T.rotation[None].copy(), dt)
+    inp = ruckig.InputParameter(1)
+    inp.current_position, inp.target_position = [t_from], [t_to]
+    inp.max_velocity, inp.max_acceleration, inp.max_jerk = [rate[0]], [rate[1]], [rate[2]]
+    traj = ruckig.Trajectory(1)
+    ruckig.Ruckig(1).calculate(inp, traj)
+    n = int(np.ceil(traj.duration / dt)) + 1
+    taus = [traj.at_time(min(k * dt, traj.duration))[0][0] for k in range(n)]
+    taus[-1] = t_to
+    positions, rotations = np.empty((n, 3)), np.empty((n, 3, 3))
+    for k, tau in enumerate(taus):
+        T = path.at(tau)  # a shared scratch SE3: copy out at once
+        positions[k], rotations[k] = T.translation, T.rotation
+    return PosePath(positions, rotations, dt)
+
+
+def resume_path(path: PosePath, t_from: float, dt: float, ramp_s: float = 0.5) -> PosePath:
+    """The rest of ``path`` from plan time t_from, starting at rest: the plan's rate eases in from 0 over ramp_s.
+
+    The rate follows the quintic blend (zero rate and acceleration at the start), so the
+    path parameter is tau(t) = t_from + ramp_s (2.5 x^4 - 3 x^5 + x^6), x = t / ramp_s,
+    during the ramp and advances at the plan's own rate after it.
+    """
+    t_from = min(max(t_from, 0.0), path.duration)
+    taus, t = [], 0.0
+    while True:
+        x = min(t / ramp_s, 1.0) if ramp_s > 0 else 1.0
+        tau = t_from + (ramp_s * (2.5 * x**4 - 3.0 * x**5 + x**6) if x < 1.0 else 0.5 * ramp_s + (t - ramp_s))
+        if tau >= path.duration:
+            taus.append(path.duration)
+            break
+        taus.append(tau)
+        t += dt
+    positions, rotations = np.empty((len(taus), 3)), np.empty((len(taus), 3, 3))
+    for k, tau in enumerate(taus):
+        T = path.at(tau)  # a shared scratch SE3: copy out at once
+        positions[k], rotations[k] = T.translation, T.rotation
+    return PosePath(positions, rotations, dt)
+
+
+def slowed_path(path: PosePath, factor: float) -> PosePath:
+    """The same poses, followed ``factor`` (>= 1) times slower: tau(t) = t / factor."""
+    if factor < 1.0:
+        raise ValueError(f"slow-down factor {factor} must be at least 1")
+    n = int(np.ceil(path.duration * factor / path.dt - 1e-9)) + 1
+    positions, rotations = np.empty((n, 3)), np.empty((n, 3, 3))
+    for k in range(n):
+        T = path.at(min(k * path.dt / factor, path.duration))  # a shared scratch SE3: copy out at once
+        positions[k], rotations[k] = T.translation, T.rotation
+    return PosePath(positions, rotations, path.dt)
+
+
 def spline_path(times: np.ndarray, poses: np.ndarray, dt: float) -> PosePath:
     """C2 interpolation of time-stamped poses (N x 4 x 4), resampled every dt, at rest at both ends."""
     times = np.asarray(times, dtype=float)
