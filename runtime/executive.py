@@ -67,9 +67,9 @@ class State(str, enum.Enum):
 
 
 _STOPS = (State.PROTECTIVE_STOP, State.FAULT, State.ESTOP)
+_MOTION = (State.MOVING, State.EXECUTING, State.BACKTRACKING)
 #: The interpreter's thread switch interval while a loop runs (s).
 SWITCH_INTERVAL_S = 0.0005
-_MOTION = (State.MOVING, State.EXECUTING, State.BACKTRACKING)
 
 
 @dataclass(frozen=True)

@@ -141,11 +141,7 @@ def retrace_path(path: PosePath, t_from: float, t_to: float, dt: float, rate: tu
     n = int(np.ceil(traj.duration / dt)) + 1
     taus = [traj.at_time(min(k * dt, traj.duration))[0][0] for k in range(n)]
     taus[-1] = t_to
-    positions, rotations = np.empty((n, 3)), np.empty((n, 3, 3))
-    for k, tau in enumerate(taus):
-        T = path.at(tau)  # a shared scratch SE3: copy out at once
-        positions[k], rotations[k] = T.translation, T.rotation
-    return PosePath(positions, rotations, dt)
+    return resample(path, taus, dt)
 
 
 def resume_path(path: PosePath, t_from: float, dt: float, ramp_s: float = 0.5) -> PosePath:
@@ -165,11 +161,7 @@ def resume_path(path: PosePath, t_from: float, dt: float, ramp_s: float = 0.5) -
             break
         taus.append(tau)
         t += dt
-    positions, rotations = np.empty((len(taus), 3)), np.empty((len(taus), 3, 3))
-    for k, tau in enumerate(taus):
-        T = path.at(tau)  # a shared scratch SE3: copy out at once
-        positions[k], rotations[k] = T.translation, T.rotation
-    return PosePath(positions, rotations, dt)
+    return resample(path, taus, dt)
 
 
 def slowed_path(path: PosePath, factor: float) -> PosePath:
@@ -177,11 +169,16 @@ def slowed_path(path: PosePath, factor: float) -> PosePath:
     if factor < 1.0:
         raise ValueError(f"slow-down factor {factor} must be at least 1")
     n = int(np.ceil(path.duration * factor / path.dt - 1e-9)) + 1
-    positions, rotations = np.empty((n, 3)), np.empty((n, 3, 3))
-    for k in range(n):
-        T = path.at(min(k * path.dt / factor, path.duration))  # a shared scratch SE3: copy out at once
+    return resample(path, [min(k * path.dt / factor, path.duration) for k in range(n)], path.dt)
+
+
+def resample(path: PosePath, taus, dt: float) -> PosePath:
+    """The path's poses at plan times ``taus``, as a new path sampled every dt."""
+    positions, rotations = np.empty((len(taus), 3)), np.empty((len(taus), 3, 3))
+    for k, tau in enumerate(taus):
+        T = path.at(tau)  # a shared scratch SE3: copy out at once
         positions[k], rotations[k] = T.translation, T.rotation
-    return PosePath(positions, rotations, path.dt)
+    return PosePath(positions, rotations, dt)
 
 
 def spline_path(times: np.ndarray, poses: np.ndarray, dt: float) -> PosePath:
