@@ -46,6 +46,8 @@ def register(sub) -> None:
         "stale-state, nan-reference, overrun",
     )
     r.add_argument("--log", type=Path, help="execution log (MCAP) to write (default: rigvid-logs/run-<UTC time>.mcap)")
+    r.add_argument("--miss-limit", type=int, help="consecutive deadline misses before a protective stop (default: the "
+                   "executive's 5; raise it only for simulated arms on loaded machines)")
     r.add_argument("--track", metavar="CAMERA", help="closed loop: track the object live in this camera's frames, detect "
                    "deviations from the plan and recover (backtrack / re-align); needs --mesh or --scene")
     r.add_argument("--mesh", type=Path, help="the tracked object's mesh (.ply, .obj, .stl; metres, the rollout's object frame)")
@@ -131,6 +133,7 @@ def _plan(args) -> dict:
 
 def run_command(args) -> int:
     from rigvid.drivers import registry
+    from rigvid.runtime.executive import ExecutiveConfig
     from rigvid.runtime.fault_injection import FaultInjector, parse_injection
     from rigvid.runtime.plan_runner import hold_for, run_plan
     from rigvid.runtime.planner import check_plan
@@ -158,7 +161,13 @@ def run_command(args) -> int:
     task, mesh = _scene_and_mesh(args)
     if task is not None:
         options["scene"] = task.scene()
-    with executive_session(args.robot, realtime=realtime, arm=key, log_path=log_path, log_metadata=metadata, **options) as (robot, ex):
+    config = ExecutiveConfig()
+    if args.miss_limit is not None:
+        if args.miss_limit < 1:
+            raise RigvidError(f"--miss-limit {args.miss_limit} must be at least 1")
+        config = ExecutiveConfig(max_consecutive_misses=args.miss_limit)
+    with executive_session(args.robot, realtime=realtime, arm=key, config=config, log_path=log_path, log_metadata=metadata,
+                           **options) as (robot, ex):
 
         def start_injection(executive):
             nonlocal injector
