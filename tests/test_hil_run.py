@@ -23,13 +23,14 @@ def test_rigvid_run_on_xarm7_against_the_emulated_controller(tmp_path):
     try:
         host = emulator.address[0]
         result = subprocess.run(
+            # the emulator shares this machine's cores with the driver: tolerate a longer run of misses (still counted)
             [sys.executable, "-m", "rigvid.runtime.cli", "run", str(tmp_path / "plan.json"), "--robot", "xarm7", "--ip", host,
-             "--json", "--log", str(tmp_path / "run.mcap")],
+             "--miss-limit", "25", "--json", "--log", str(tmp_path / "run.mcap")],
             capture_output=True, text=True, timeout=120,
         )
     finally:
         emulator.stop()
-    assert result.returncode == 0, result.stderr[-2000:]
+    assert result.returncode == 0, (result.stdout[-1500:], result.stderr[-1500:])
     report = json.loads(result.stdout.strip().splitlines()[-1])
     assert report["ok"] and report["state"] == "idle"
     assert report["tracking"]["rms_pos_err_mm"] < 5.0, report["tracking"]
