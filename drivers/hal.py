@@ -171,7 +171,9 @@ class Camera(Protocol):
     @property
     def intrinsics(self) -> CameraIntrinsics: ...
 
-    def read(self) -> RGBDFrame: ...
+    def read(self, color: bool = True) -> RGBDFrame:
+        """The newest frame; ``color=False`` lets a camera skip the colour image (rgb is then all zeros)."""
+        ...
 
 
 @dataclass

@@ -155,6 +155,8 @@ class TrackerSpec:
     description: object  # the arm's RobotDescription (for the held object's prediction)
     icp: object = None  # IcpConfig (default: the tracker's)
     filter: PoseFilterConfig = PoseFilterConfig()
+    #: The CPU tracker works on depth alone: the camera may skip colour (half the sim's rendering).
+    needs_color: bool = False
 
     def build(self) -> LiveTracker:
         from rigvid.skills.tracker import IcpConfig, IcpTracker
@@ -221,6 +223,7 @@ class TrackerProcess:
 
     def __init__(self, executive, camera, spec: TrackerSpec, fps: float = 30.0, start_timeout_s: float = 120.0):
         self.ex, self.camera, self.period = executive, camera, 1.0 / fps
+        self._color = spec.needs_color
         self._centre = 0.5 * (spec.vertices.min(axis=0) + spec.vertices.max(axis=0))
         h, w = camera.intrinsics.height, camera.intrinsics.width
         self._rgb_shm = shared_memory.SharedMemory(create=True, size=SLOTS * h * w * 3)
@@ -327,7 +330,7 @@ class TrackerProcess:
             self.error = f"the tracker process is gone ({exc})"
 
     def _capture(self, slot: int):
-        frame = self.camera.read()
+        frame = self.camera.read(color=self._color)
         status = self.ex.status
         self._rgb[slot] = frame.rgb
         self._depth[slot] = frame.depth

@@ -139,24 +139,28 @@ class SimCamera:
     def T_world_cam(self) -> np.ndarray:
         return self.spec.T_world_cam.copy()
 
-    def read(self) -> RGBDFrame:
+    def read(self, color: bool = True) -> RGBDFrame:
+        """RGB and depth; with ``color=False`` depth only (one render instead of two; rgb all zeros)."""
         if not self._finalizer.alive:
             raise RigvidError(f"camera {self.name!r} is closed")
-        return self._render_thread.submit(self._read).result()
+        return self._render_thread.submit(self._read, color).result()
 
     def close(self) -> None:
         self._finalizer()
 
-    def _read(self) -> RGBDFrame:
+    def _read(self, color: bool) -> RGBDFrame:
         # Physics is kept current by the arm's loop; stepping it from this (lower-priority) thread would
         # hold the world's lock where a preempted render thread could keep the loop waiting for it.
         self.world.sync(max_lag_s=SYNC_LAG_S)
         t = self.clock.now()
         self.world.snapshot(self._data)
         renderer = self._slot.get(self.world.model, self.spec.height, self.spec.width)
-        renderer.disable_depth_rendering()
-        renderer.update_scene(self._data, camera=self.name)
-        rgb = renderer.render().copy()
+        if color:
+            renderer.disable_depth_rendering()
+            renderer.update_scene(self._data, camera=self.name)
+            rgb = renderer.render().copy()
+        else:
+            rgb = np.zeros((self.spec.height, self.spec.width, 3), np.uint8)
         renderer.enable_depth_rendering()
         renderer.update_scene(self._data, camera=self.name)
         depth = renderer.render().astype(np.float32)
