@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import inspect
 import multiprocessing
 import queue
 import threading
@@ -78,6 +79,8 @@ class LiveTracker:
         self._T_cam_base = invert(self.T_base_cam)
         self.filter = PoseFilter(filter_config)
         self.tool = tool
+        # A tracker may take the caller's prediction (IcpTracker does; a FoundationPose-shaped one may not).
+        self._takes_prediction = "T_pred" in inspect.signature(tracker.track).parameters
         self.held = False
         self._T_tool_obj: np.ndarray | None = None  # the object in the tool at the last good frame
         self.frames = 0
@@ -100,7 +103,7 @@ class LiveTracker:
     def process(self, frame, plan_time: float, q=None) -> Observation:
         """Track one frame; ``q`` (the arm's joints at capture) gives the held object's prediction."""
         t0 = time.perf_counter()
-        held = self._held_prediction(q)
+        held = self._held_prediction(q) if self._takes_prediction else None
         if held is None:
             result = self.tracker.track(frame.rgb, frame.depth, self.K)
         else:

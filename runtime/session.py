@@ -6,7 +6,7 @@ import time
 
 from rigvid.drivers import registry
 from rigvid.drivers.errors import RigvidError
-from rigvid.runtime.executive import _MOTION, Executive, ExecutiveConfig, State
+from rigvid.runtime.executive import _MOTION, Executive, ExecutiveConfig
 
 
 @contextlib.contextmanager

@@ -57,7 +57,7 @@ def execute_demo(run_dir: Path, task, perturb: str | None = None, closed_loop: b
         delay = follow.duration * rng.uniform(*PERTURB_WINDOW)
 
         def on_step(name: str, executive) -> None:
-            executive._tick_hook = hook
+            executive._tick_hook = hook  # from the first step on (not during the move to the start)
             if name == "follow" and perturbation is not None:
                 perturbation.arm(executive.clock.now() + delay)
 
