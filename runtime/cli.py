@@ -26,6 +26,7 @@ COMMAND_MODULES = (
     "rigvid.runtime.commands.bench",
     "rigvid.runtime.commands.sim",
     "rigvid.runtime.commands.imitate",
+    "rigvid.runtime.commands.tasks",
     "rigvid.runtime.commands.pendant",
     "rigvid.calibration.cli",
 )

@@ -289,8 +289,10 @@ def _check_plan(p: PlanChoice, scene) -> None:
     elif not scene.simulated and scene.calibration() is None:
         raise AdapterError(f"plan: needs the camera's pose in the robot base (T_base_cam): put calib.yaml into "
                            f"{scene.spec} or give --calib FILE (`rigvid calibrate handeye` writes it)")
-    if scene.simulated and (p.robot or p.calib):
-        raise AdapterError("the simulated scene plans for its own robot and camera; --robot and --calib are for scene folders")
+    if scene.simulated and p.calib:
+        raise AdapterError("a simulated task plans with its own camera's true pose; --calib is for scene folders")
+    if scene.simulated and p.robot and p.robot != scene.task.robot:
+        raise AdapterError(f"the simulated {scene.spec} scene was built for {scene.task.robot}, not {p.robot}")
 
 
 # --------------------------------------------------------------------------- factories

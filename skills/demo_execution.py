@@ -1,13 +1,13 @@
-"""Executing the pour demo's plan on sim-xarm7: closed loop (default) or open loop, optionally perturbed.
+"""Executing a simulated task's plan on its robot: closed loop (default) or open loop, optionally perturbed.
 
-The plan runs in the pour scene in lockstep (simulation time), the can physically
-grasped and carried. Closed loop, the side camera's frames are tracked live by the CPU
-tracker and the run recovers from deviations (runtime/closed_loop.py). A perturbation
-starts part-way through the ``follow`` step (the point chosen from the seed):
+The plan runs in the task's scene in lockstep (simulation time), the active object
+physically grasped and carried. Closed loop, the task camera's frames are tracked live by
+the CPU tracker and the run recovers from deviations (runtime/closed_loop.py). A
+perturbation starts part-way through the ``follow`` step (the point chosen from the seed):
 
-* ``push``: a horizontal shove on the arm's wrist (link 7) that displaces the tool by
-  about 6 cm before letting go;
-* ``twist``: the can turned in the grasp by 25-30 deg (either way) about the pads' axis.
+* ``push``: a horizontal shove on the arm's wrist (the last joint's link) that displaces the tool
+  by about 6 cm before letting go;
+* ``twist``: the object turned in the grasp by 25-30 deg (either way) about the pads' axis.
 
 Afterwards: the task's success check and an image strip of the run.
 """
@@ -28,21 +28,21 @@ TWIST_DEG = (25.0, 30.0)
 
 
 def execute_demo(run_dir: Path, task, perturb: str | None = None, closed_loop: bool = True, seed: int = 0) -> dict:
-    """Run plan.json; return {"run": report, "check": PourCheck, "perturbations": [...]}; writes execution.json and the strip."""
+    """Run plan.json; return {"run": report, "check": TaskCheck, "perturbations": [...]}; writes execution.json and the strip."""
     from rigvid.runtime.session import executive_session
     from rigvid.runtime.trajectory.plan import read_plan
-    from rigvid.skills.pour import CAMERA, spout_above_plant
+    from rigvid.skills.task import SETTLE_S
     from rigvid.skills.video import Video, write_strip
 
     if perturb is not None and perturb not in PERTURBATIONS:
         raise ValueError(f"unknown perturbation {perturb!r}; known: {', '.join(PERTURBATIONS)}")
     plan = read_plan(run_dir / "plan.json")
     frames: list[np.ndarray] = []
-    with executive_session("sim-xarm7", realtime=False, scene=task.scene()) as (robot, ex):
-        camera = robot.cameras[CAMERA]
+    with executive_session(task.robot, realtime=False, scene=task.scene()) as (robot, ex):
+        camera = robot.cameras[task.camera]
         frames.append(camera.read().rgb)
         next_t = [ex.clock.now() + STRIP_PERIOD_S]
-        perturbation = _perturbation(perturb, robot, ex, seed)
+        perturbation = _perturbation(perturb, robot, ex, task, seed)
 
         def hook(executive) -> None:
             now = executive.clock.now()
@@ -68,8 +68,9 @@ def execute_demo(run_dir: Path, task, perturb: str | None = None, closed_loop: b
 
             report = run_plan(plan, ex, robot.grippers["arm"], realtime=False, on_step=on_step)
         ex._tick_hook = None
+        ex.run(lambda: False, timeout_s=SETTLE_S)  # a released object lands before the check
         frames.append(camera.read().rgb)
-        check = spout_above_plant(robot.backend, task)
+        check = task.check(robot.backend)
     strip = Video(frames=np.stack(frames), fps=1.0 / STRIP_PERIOD_S, source={"generator": "rigvid demo execution"},
                   simulated=True)
     write_strip(strip, run_dir / "execution_strip.png", n=min(8, len(frames)))
@@ -84,22 +85,20 @@ def _closed_loop(plan, robot, ex, camera, task, on_step) -> dict:
     from rigvid.runtime.closed_loop import ClosedLoopRunner
     from rigvid.runtime.live_tracking import LiveTracker, LockstepFrames, ToolKinematics
     from rigvid.skills.objects import part_mesh
-    from rigvid.skills.pour import CAN
     from rigvid.skills.tracker import IcpConfig, IcpTracker
 
     world = robot.backend
     T_base_world = invert(task.scene().arms[0].T_world_base)
-    live = LiveTracker(IcpTracker(part_mesh(task.can.model), IcpConfig(seed=task.seed)), camera.intrinsics.K, plan.T_base_cam,
-                       tool=ToolKinematics(ex.description))
+    live = LiveTracker(IcpTracker(part_mesh(task.active_model), IcpConfig(seed=task.seed)), camera.intrinsics.K,
+                       plan.T_base_cam, tool=ToolKinematics(ex.description))
     with LockstepFrames(ex, camera, live) as frames:
         runner = ClosedLoopRunner(plan, ex, robot.grippers["arm"], frames, ex.supervisor.safety, realtime=False,
-                                  truth=lambda: T_base_world @ world.object_pose(CAN), on_step=on_step)
+                                  truth=lambda: T_base_world @ world.object_pose(task.active), on_step=on_step)
         return runner.run()
 
 
-def _perturbation(kind: str | None, robot, ex, seed: int):
+def _perturbation(kind: str | None, robot, ex, task, seed: int):
     from rigvid.sim_backends.perturb import Push, Twist
-    from rigvid.skills.pour import CAN
 
     if kind is None:
         return None
@@ -110,5 +109,11 @@ def _perturbation(kind: str | None, robot, ex, seed: int):
         def displacement() -> float:
             return float(np.linalg.norm(ex.tool_pose(ex.q)[:3, 3] - ex.tool_pose(ex.q_cmd)[:3, 3]))
 
-        return Push(robot.backend, "arm/link7", np.array([np.cos(angle), np.sin(angle), 0.0]), displacement)
-    return Twist(robot.backend, "arm", CAN, angle_deg=float(rng.uniform(*TWIST_DEG)) * rng.choice([-1.0, 1.0]))
+        return Push(robot.backend, _wrist_body(robot.backend.model, ex.description), np.array([np.cos(angle), np.sin(angle), 0.0]), displacement)
+    return Twist(robot.backend, "arm", task.active, angle_deg=float(rng.uniform(*TWIST_DEG)) * rng.choice([-1.0, 1.0]))
+
+
+def _wrist_body(model, description) -> str:
+    """The MuJoCo body that the arm's last joint moves (xArm7: link7)."""
+    joint = model.joint(f"arm/{description.arm_joints[-1]}").id
+    return model.body(int(model.jnt_bodyid[joint])).name

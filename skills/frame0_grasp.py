@@ -1,6 +1,6 @@
 """Grasps on the first frame for the grasp stage: with task knowledge (a region of the object), or on the whole mask.
 
-:func:`hinted_grasps` (the pour can's handle, :class:`~rigvid.skills.scene.GraspHint`): the
+:func:`hinted_grasps` (the pour can's handle, :class:`~rigvid.skills.task.GraspHint`): the
 sampler runs on the mask pixels whose points fall in the hint's box of the object frame
 (through the tracker's frame-0 pose), with the table plane from around the whole object;
 grasps whose centre lies in the box and whose approach is from above are kept, most
@@ -16,7 +16,7 @@ from rigvid.drivers.frames import invert
 from rigvid.skills.adapters import GraspChoice, anygrasp_sampler
 from rigvid.skills.grasp_sampler import GraspCandidate, GraspError, fit_plane_ransac, grasps_from_rgbd
 from rigvid.skills.rgbd import back_project, back_project_pixels, valid_depth
-from rigvid.skills.scene import GraspHint
+from rigvid.skills.task import GraspHint
 
 
 def table_plane(depth0: np.ndarray, mask: np.ndarray, K: np.ndarray, rng: np.random.Generator):

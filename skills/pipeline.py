@@ -2,13 +2,13 @@
 
 Stages, in order (each reads only the artifacts of earlier stages, so any stage can be
 re-run alone with :func:`run_stages` ``(run_dir, first=NAME)``). The scene is a
-:class:`~rigvid.skills.scene.SceneSource` (the simulated pour scene, or an RGB-D scene
+:class:`~rigvid.skills.scene.SceneSource` (a simulated task's scene, or an RGB-D scene
 folder) and every stage's adapter a recorded choice (:mod:`rigvid.skills.adapters`):
 
 ==========  ==========================================================================
 ``video``   video.mp4 (+ .json sidecar), frames.npz (at the scene image's size),
             provenance.json; the simulated scene also writes ground_truth.npz (sim
-            truth: T_cam_obj, depth, can masks, K, T_world_cam; it is the scene's
+            truth: T_cam_obj, depth, active-object masks, K, T_world_cam; it is the scene's
             "sensor" frame 0 and the error reference)
 ``filter``  verdicts.json (pass-through judge by default: offline); with a VLM judge and a
             source that can regenerate (Kling, several video files), up to 5 attempts
@@ -52,7 +52,6 @@ from scipy import ndimage
 from rigvid.drivers.errors import RigvidError, ValidationError
 from rigvid.drivers.frames import invert, make_T, pose_error
 from rigvid.skills.adapters import Choices, check_choices, default_choices
-from rigvid.skills.pour import CAN
 from rigvid.skills.rgbd import m_to_mm_u16, mm_u16_to_m
 from rigvid.skills.scene import SceneSource, open_scene
 
@@ -87,7 +86,7 @@ class RunContext:
 
     @property
     def task(self):
-        """The simulated scene's PourTask (the demo executes and checks it)."""
+        """The simulated scene's task (``SimTask``: the demo executes and checks it)."""
         if not self.scene.simulated:
             raise StageError(f"{self.scene.spec} is a scene folder, not a simulated task")
         return self.scene.task
@@ -103,13 +102,14 @@ class RunContext:
 
 
 def new_run(run_dir: Path, command: str, scene: str | SceneSource = "pour", seed: int = 0, choices: Choices | None = None,
-            last: str = "plan") -> RunContext:
+            last: str = "plan", robot: str | None = None) -> RunContext:
     """Create the run folder and its task.json; the choices are checked for the stages up to ``last``.
 
-    ``scene``: "pour", a scene folder's path, or a source already opened for ``run_dir``.
+    ``scene``: a simulated task's name (on ``robot``, default the task's), a scene folder's path,
+    or a source already opened for ``run_dir``.
     """
     run_dir = Path(run_dir)
-    source = open_scene(scene, run_dir, seed) if isinstance(scene, str) else scene
+    source = open_scene(scene, run_dir, seed, robot) if isinstance(scene, str) else scene
     if choices is None:
         choices = default_choices(source.simulated, source.frame0().mask is not None if not source.simulated else False)
     if last not in STAGES:
@@ -117,6 +117,8 @@ def new_run(run_dir: Path, command: str, scene: str | SceneSource = "pour", seed
     check_choices(choices, source, STAGES[: STAGES.index(last) + 1])
     run_dir.mkdir(parents=True, exist_ok=True)
     doc = {"scene": source.spec, "seed": seed, "command": command, "adapters": choices.to_dict()}
+    if source.simulated:
+        doc["robot"] = source.task.robot
     (run_dir / "task.json").write_text(json.dumps(doc, indent=2))
     return RunContext(run_dir, command, seed, source, choices)
 
@@ -128,7 +130,7 @@ def load_run(run_dir: Path) -> RunContext:
     if not p.is_file():
         raise StageError(f"{run_dir}: not a run folder (no task.json)")
     doc = json.loads(p.read_text())
-    scene = open_scene(doc.get("scene", "pour"), run_dir, int(doc["seed"]))
+    scene = open_scene(doc.get("scene", "pour"), run_dir, int(doc["seed"]), doc.get("robot"))
     if "adapters" in doc:
         choices = Choices.from_dict(doc["adapters"])
     else:  # a run folder written before adapters were recorded: the sim defaults and its user mask
@@ -248,13 +250,13 @@ def stage_mask(ctx: RunContext) -> dict:
     finder = object_finder(ctx.choices.mask, ctx.scene, ctx.choices.filter)
     if finder is None:
         mask = ctx.scene.frame0().mask
-        doc = {"source": "simulator segmentation (ground truth)", "object": CAN}
+        doc = {"source": "simulator segmentation (ground truth)", "object": ctx.task.active}
     else:
         found = finder.find(ctx.scene.image(), ctx.command)  # checks the size against the scene image
         mask = found.mask
         prov = dict(found.provenance)
         doc = {"source": prov.get("source") or prov.get("method"), **found.to_dict()}
-        doc["object"] = CAN if ctx.scene.simulated else found.name
+        doc["object"] = ctx.task.active if ctx.scene.simulated else found.name
     if not mask.any():
         raise StageError("the active-object mask is empty")
     cv2.imwrite(str(ctx.path("mask.png")), mask.astype(np.uint8) * 255)
@@ -401,7 +403,7 @@ def stage_track(ctx: RunContext, progress: Callable[[int, int], None] | None = N
 
 def _object_name(ctx: RunContext) -> str:
     if ctx.scene.simulated:
-        return CAN
+        return ctx.task.active
     doc = json.loads(ctx.need("mask.json").read_text())
     return str(doc.get("object") or "object")
 
@@ -512,6 +514,7 @@ def stage_plan(ctx: RunContext) -> dict:
     provenance = {"run_dir": str(ctx.run_dir), "scene": ctx.scene.spec, "seed": ctx.seed}
     alt_path = ctx.path("grasp_alternatives.json")
     alternatives = json.loads(alt_path.read_text())["T_obj_ee"] if alt_path.is_file() else []
+    release = bool(ctx.scene.simulated and ctx.task.release)  # a placing task lets go at the end
     grasps = [("grasp.json", grasp.T_obj_ee)] + [(f"alternative {i + 1}", np.array(T)) for i, T in enumerate(alternatives)]
     errors = []
     for which, T_obj_ee in grasps:
@@ -519,7 +522,8 @@ def stage_plan(ctx: RunContext) -> dict:
             for speed in PLAN_SPEED_FACTORS:
                 candidate = dataclasses.replace(grasp, T_obj_ee=T_obj_ee @ T_flip)
                 try:
-                    plan, report = build_plan(rollout, T_base_cam, candidate, desc, safety, PlanOptions(speed_factor=speed),
+                    plan, report = build_plan(rollout, T_base_cam, candidate, desc, safety,
+                                              PlanOptions(speed_factor=speed, release=release),
                                               provenance={**provenance, "grasp": which, "jaws": jaws})
                 except ValidationError as exc:
                     errors.append(f"{which}, jaws {jaws}, speed {speed}: {exc}")

@@ -28,7 +28,9 @@ from rigvid.drivers.frames import look_at, make_T
 from rigvid.runtime.trajectory.path import quintic
 from rigvid.sim_backends.robots import femto_bolt, xarm7_scene
 from rigvid.sim_backends.scene import SceneSpec
+from rigvid.skills.grasp_sampler import GraspConfig
 from rigvid.skills.objects import PottedPlant, WateringCan, object_spec, potted_plant, watering_can
+from rigvid.skills.task import GraspHint
 
 COMMAND = "pour water on the plant"
 SCENE_NAME = "pour"
@@ -41,6 +43,10 @@ CAMERA_EYE = (0.45, -0.72, 0.42)
 CAMERA_TARGET = (0.45, 0.02, 0.15)
 #: The xArm7 turned away (joint 1 at pi) while the demonstration is filmed: not in the can's way.
 PARKED_Q = np.array([np.pi, -0.3, 0.0, 0.8, 0.0, 1.1, 0.0])
+#: Sampler settings for the can's handle crop: the bar is ~2.4 cm across and ~170 pixels in view, so
+#: normals are estimated over 6 mm (the default 12 mm blends its sides into its top) on a
+#: 1.5 mm voxel grid, and two supporting points between the fingers suffice.
+HANDLE_GRASP_CONFIG = GraspConfig(normal_radius_m=0.006, voxel_m=0.0015, min_support=2)
 
 
 @dataclass(frozen=True)
@@ -62,17 +68,27 @@ class Demonstration:
 
 @dataclass(frozen=True)
 class PourTask:
-    """Everything that defines one pour: models, placement, demonstration, scene."""
+    """Everything that defines one pour: models, placement, demonstration, scene (a ``SimTask``)."""
 
     can: WateringCan
     plant: PottedPlant
     demo: Demonstration
     plant_xy: tuple[float, float]
     seed: int
+    name: str = SCENE_NAME
+    robot: str = "sim-xarm7"
+    release: bool = False
+    command: str = COMMAND
+    active: str = CAN
+    camera: str = CAMERA
 
     @property
-    def command(self) -> str:
-        return COMMAND
+    def active_model(self):
+        return self.can.model
+
+    @property
+    def fps(self) -> float:
+        return self.demo.fps
 
     @property
     def T_world_can_start(self) -> np.ndarray:
@@ -98,9 +114,20 @@ class PourTask:
         """T_world_can at every video frame, (N, 4, 4)."""
         return np.array([can_pose_at(self, k / self.demo.fps) for k in range(self.demo.n_frames)])
 
+    def demonstration(self) -> dict[str, np.ndarray]:
+        return {CAN: self.demonstration_poses()}
 
-def pour_task(seed: int = 0) -> PourTask:
+    def grasp_hint(self) -> GraspHint:
+        return GraspHint("handle", self.can.handle_region_obj, self.can.T_obj_handle_grasp, HANDLE_GRASP_CONFIG)
+
+    def check(self, world) -> "PourCheck":
+        return spout_above_plant(world, self)
+
+
+def pour_task(seed: int = 0, robot: str = "sim-xarm7") -> PourTask:
     """The pour; seed 0 is the nominal demonstration, others jitter start, timing and tilt."""
+    if robot != "sim-xarm7":
+        raise ValueError(f"pour: no scene for {robot!r} (known: sim-xarm7)")
     demo = Demonstration()
     if seed != 0:
         rng = np.random.default_rng(seed)
@@ -113,8 +140,6 @@ def pour_task(seed: int = 0) -> PourTask:
             lift_m=float(rng.uniform(0.15, 0.17)),
         )
     return PourTask(watering_can(), potted_plant(), demo, PLANT_XY, seed)
-
-
 
 
 def _end_pose(task: PourTask) -> np.ndarray:
@@ -159,6 +184,10 @@ class PourCheck:
             "spout_to_plant_axis_m": round(self.horizontal_m, 4),
             "spout_above_foliage_m": round(self.above_foliage_m, 4),
         }
+
+    def summary(self) -> str:
+        return (f"spout {self.horizontal_m * 1e3:.0f} mm from the plant's axis, "
+                f"{self.above_foliage_m * 1e3:.0f} mm above the foliage")
 
 
 def check_pour(task: PourTask, T_world_can: np.ndarray, T_world_plant: np.ndarray | None = None) -> PourCheck:

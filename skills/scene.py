@@ -1,50 +1,33 @@
-"""Where the imitation stages get the scene from: the simulated pour scene or an RGB-D scene folder.
+"""Where the imitation stages get the scene from: a simulated task's scene or an RGB-D scene folder.
 
 A :class:`SceneSource` gives what the paper's inputs are — the first frame's RGB, its real
 (sensor) depth and intrinsics — plus what later stages need: the active-object mask if the
 scene has one, the object's mesh (the tracker), the camera calibration (the plan) and the
-robot. :class:`SimPourScene` answers from the simulator (its "sensor" depth is the rendered
-depth of the demonstration's first frame, read from the run folder's ground_truth.npz, so
-the video stage must run first); :class:`FolderScene` from a folder the user recorded
-(``rigvid.skills.scene_folder``).
+robot. :class:`SimTaskScene` answers from the simulator for a task of the library
+(``skills/tasks.py``; its "sensor" depth is the rendered depth of the demonstration's first
+frame, read from the run folder's ground_truth.npz, so the video stage must run first);
+:class:`FolderScene` from a folder the user recorded (``rigvid.skills.scene_folder``).
 
 Two answers exist only where they are known: :meth:`SceneSource.truth` (object poses, depth
 and masks of the video's frames; the simulator's, or a folder's optional truth.npz) is used
-for error reports and never as input; :meth:`SceneSource.grasp_hint` is task knowledge (the
-pour task's handle region and nominal grasp), absent for a generic scene.
+for error reports and never as input; :meth:`SceneSource.grasp_hint` is task knowledge (e.g.
+the pour can's handle region and nominal grasp), absent for a generic scene.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Protocol
 
 import numpy as np
 
 from rigvid.drivers.errors import RigvidError, ValidationError
-from rigvid.skills.grasp_sampler import GraspConfig
 from rigvid.skills.rgbd import RgbdFrame
 from rigvid.skills.scene_folder import SceneFolder, SceneTruth, read_scene_folder, read_truth
-
-SIM_SCENES = ("pour",)
-#: Sampler settings for the pour can's handle crop: the bar is ~2.4 cm across and ~170 pixels in view, so
-#: normals are estimated over 6 mm (the default 12 mm blends its sides into its top) on a
-#: 1.5 mm voxel grid, and two supporting points between the fingers suffice.
-HANDLE_GRASP_CONFIG = GraspConfig(normal_radius_m=0.006, voxel_m=0.0015, min_support=2)
+from rigvid.skills.task import GraspHint
 
 
 class SceneError(RigvidError):
     """The scene cannot give what a stage asks for (not yet rendered, not in the folder, ...)."""
-
-
-@dataclass(frozen=True)
-class GraspHint:
-    """Task knowledge for the grasp: keep grasps whose centre lies in a box of the object frame."""
-
-    name: str
-    region_obj: tuple[np.ndarray, np.ndarray]  # (lo, hi) corners, metres, object frame
-    T_obj_nominal: np.ndarray  # the fallback grasp (TCP in the object frame)
-    config: GraspConfig
 
 
 class SceneSource(Protocol):
@@ -81,14 +64,14 @@ class SceneSource(Protocol):
         """Task knowledge for the grasp, or None."""
 
 
-class SimPourScene:
-    """The simulated pour scene of one seed; frame-0 data from the run folder's ground_truth.npz."""
+class SimTaskScene:
+    """A simulated task's scene (one seed, one robot); frame-0 data from the run folder's ground_truth.npz."""
 
     simulated = True
 
     def __init__(self, task, run_dir: Path):
         self.task = task
-        self.spec = "pour"
+        self.spec = task.name
         self._gt_path = Path(run_dir) / "ground_truth.npz"
         self._frames_path = Path(run_dir) / "frames.npz"
         self._cache: dict[tuple[str, str, int], np.ndarray] = {}
@@ -119,7 +102,7 @@ class SimPourScene:
     def mesh(self):
         from rigvid.skills.objects import part_mesh
 
-        return part_mesh(self.task.can.model)
+        return part_mesh(self.task.active_model)
 
     def mesh_file(self, run_dir: Path) -> Path:
         from rigvid.skills.o3d import open3d
@@ -134,12 +117,12 @@ class SimPourScene:
         from rigvid.drivers.frames import invert
 
         scene = self.task.scene()
-        cam = scene.cameras[0]
+        cam = next(c for c in scene.cameras if c.name == self.task.camera)
         intr = cam.intrinsics
         return CalibrationFile(
             mode=EYE_TO_HAND, T=invert(scene.arms[0].T_world_base) @ cam.T_world_cam,
             camera=Camera(K=intr.K, dist=np.zeros(5), width=intr.width, height=intr.height),
-            metadata={"source": "simulator ground truth (pour scene side camera)"})
+            metadata={"source": f"simulator ground truth ({self.task.name} scene, {self.task.camera} camera)"})
 
     def robot(self):
         return self.task.scene().arms[0].description
@@ -150,9 +133,8 @@ class SimPourScene:
         T, depth, masks = self._load(self._gt_path, "T_cam_obj", "depth_m", "masks")
         return SceneTruth(T, depth.astype(float), masks)
 
-    def grasp_hint(self) -> GraspHint:
-        can = self.task.can
-        return GraspHint("handle", can.handle_region_obj, can.T_obj_handle_grasp, HANDLE_GRASP_CONFIG)
+    def grasp_hint(self) -> GraspHint | None:
+        return self.task.grasp_hint()
 
 
 class FolderScene:
@@ -204,15 +186,15 @@ def load_mesh(path: Path, scale_to_m: float = 1.0) -> tuple[np.ndarray, np.ndarr
     return load_mesh_arrays_m(path, scale_to_m)
 
 
-def open_scene(spec: str, run_dir: Path, seed: int = 0) -> SceneSource:
-    """The scene named by ``spec``: a simulated scene ("pour") or the path of a scene folder."""
-    if spec in SIM_SCENES:
-        from rigvid.skills.pour import pour_task
+def open_scene(spec: str, run_dir: Path, seed: int = 0, robot: str | None = None) -> SceneSource:
+    """The scene named by ``spec``: a simulated task ("pour", ...; on ``robot``) or the path of a scene folder."""
+    from rigvid.skills.tasks import TASKS, make_task
 
-        return SimPourScene(pour_task(seed), run_dir)
+    if spec in TASKS:
+        return SimTaskScene(make_task(spec, seed, robot), run_dir)
     path = Path(spec)
     if not path.is_dir():
         raise ValidationError(
-            f"scene {spec!r}: neither a simulated scene ({', '.join(SIM_SCENES)}) nor a scene folder "
+            f"scene {spec!r}: neither a simulated task ({', '.join(TASKS)}) nor a scene folder "
             "(start_img.png, depth.raw, cam_K.txt; docs/formats.md)")
     return FolderScene(read_scene_folder(path))

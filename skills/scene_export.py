@@ -27,7 +27,7 @@ def export_pour_scene(folder: str | Path, seed: int = 0, depth_seed: int | None 
     from rigvid.skills.depth_align import distort_depth
     from rigvid.skills.objects import part_mesh
     from rigvid.skills.pour import pour_task
-    from rigvid.skills.scene import SimPourScene
+    from rigvid.skills.scene import SimTaskScene
     from rigvid.skills.sim_demo import render_demonstration
     from rigvid.skills.video import Video, write_video
 
@@ -35,8 +35,8 @@ def export_pour_scene(folder: str | Path, seed: int = 0, depth_seed: int | None 
     task = pour_task(seed)
     rec = render_demonstration(task)
     write_scene_folder(
-        folder, rec.rgb[0], rec.depth_m[0], rec.K, mask=rec.masks[0], mesh=part_mesh(task.can.model),
-        calib=SimPourScene(task, folder).calibration(),
+        folder, rec.rgb[0], rec.depth_m[0], rec.K, mask=rec.masks[0], mesh=part_mesh(task.active_model),
+        calib=SimTaskScene(task, folder).calibration(),
         truth=SceneTruth(rec.T_cam_obj, rec.depth_m, rec.masks))
     video = Video(frames=rec.rgb, fps=rec.fps, simulated=True,
                   source={"generator": "rigvid simulated demonstration (exported pour scene)", "seed": seed})

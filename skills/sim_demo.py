@@ -1,11 +1,12 @@
-"""A SIMULATED demonstration as a video source: the pour scene rendered while the can moves along the demonstration.
+"""A SIMULATED demonstration as a video source: a task's scene rendered while its objects move along the demonstration.
 
-:class:`SimulatedDemonstration` implements :class:`~rigvid.skills.video.VideoSource`. The
-can is placed kinematically at T_world_can(t) of the task's demonstration in every frame
-(no physics, no hand, the arm parked out of the way) and the side camera renders RGB, z-depth
-and a segmentation of the can. The returned :class:`Video` has ``simulated=True``; the
-ground truth (T_cam_can per frame, the rendered depth, the can's masks) stays on the
-source as :class:`DemoRecording`, for evaluation and for the "monocular-like" depth stage.
+:class:`SimulatedDemonstration` implements :class:`~rigvid.skills.video.VideoSource`. Every
+object that moves in the task's demonstration (``SimTask.demonstration``) is placed
+kinematically at its T_world_obj(t) in every frame (no physics, no hand, the arm parked out
+of the way) and the task's camera renders RGB, z-depth and a segmentation of the active
+object. The returned :class:`Video` has ``simulated=True``; the ground truth (T_cam_obj of
+the active object per frame, the rendered depth, its masks) stays on the source as
+:class:`DemoRecording`, for evaluation and for the "monocular-like" depth stage.
 """
 from __future__ import annotations
 
@@ -16,7 +17,6 @@ import numpy as np
 
 from rigvid.drivers.frames import invert
 from rigvid.sim_backends.world import SimWorld
-from rigvid.skills.pour import CAMERA, CAN, PourTask
 from rigvid.skills.video import Video
 
 
@@ -26,7 +26,7 @@ class DemoRecording:
 
     rgb: np.ndarray  # (N, H, W, 3) uint8
     depth_m: np.ndarray  # (N, H, W) float32 z-depth, 0 = nothing
-    masks: np.ndarray  # (N, H, W) bool: pixels of the can
+    masks: np.ndarray  # (N, H, W) bool: pixels of the active object
     T_cam_obj: np.ndarray  # (N, 4, 4)
     T_world_cam: np.ndarray  # (4, 4)
     K: np.ndarray  # (3, 3)
@@ -68,32 +68,35 @@ class SceneRenderer:
         self._renderer.close()
 
 
-def render_demonstration(task: PourTask) -> DemoRecording:
+def render_demonstration(task) -> DemoRecording:
     """Render every frame of the task's demonstration with the arm parked (see the module docstring)."""
     world = SimWorld(task.scene(parked=True))
-    renderer = SceneRenderer(world, CAMERA)
-    spec = world.index.cameras[CAMERA]
+    renderer = SceneRenderer(world, task.camera)
+    spec = world.index.cameras[task.camera]
     T_cam_world = invert(spec.T_world_cam)
-    can_body = world.index.objects[CAN]
+    active_body = world.index.objects[task.active]
+    motion = task.demonstration()
+    n = len(motion[task.active])
     rgb, depth, masks, poses = [], [], [], []
     try:
-        for T_world_can in task.demonstration_poses():
-            world.set_object_pose(CAN, T_world_can)
+        for k in range(n):
+            for name, T_world_obj in motion.items():
+                world.set_object_pose(name, T_world_obj[k])
             c, d, b = renderer.render()
             rgb.append(c)
             depth.append(d)
-            masks.append(b == can_body)
-            poses.append(T_cam_world @ world.object_pose(CAN))
+            masks.append(b == active_body)
+            poses.append(T_cam_world @ world.object_pose(task.active))
     finally:
         renderer.close()
     return DemoRecording(np.stack(rgb), np.stack(depth), np.stack(masks), np.stack(poses), spec.T_world_cam.copy(),
-                         spec.intrinsics.K.copy(), task.demo.fps)
+                         spec.intrinsics.K.copy(), task.fps)
 
 
 class SimulatedDemonstration:
     """A VideoSource that films the task's demonstration in MuJoCo (SIMULATED, not a generated video)."""
 
-    def __init__(self, task: PourTask):
+    def __init__(self, task):
         self.task = task
         self.recording: DemoRecording | None = None
 
@@ -102,10 +105,11 @@ class SimulatedDemonstration:
         if self.recording is None:
             self.recording = render_demonstration(self.task)
         source = {
-            "generator": "rigvid simulated demonstration (MuJoCo, can moved kinematically, no hand)",
+            "generator": f"rigvid simulated demonstration (MuJoCo, {self.task.active} moved kinematically, no hand)",
             "command": command,
             "attempt": attempt,
-            "scene": "pour",
+            "scene": self.task.name,
+            "robot": self.task.robot,
             "seed": self.task.seed,
         }
         return Video(frames=self.recording.rgb, fps=self.recording.fps, source=source, simulated=True)

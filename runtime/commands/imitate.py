@@ -1,11 +1,11 @@
-"""``rigvid imitate | demo``: the imitation front end in a run folder, and the embedded end-to-end pour demo.
+"""``rigvid imitate | demo``: the imitation front end in a run folder, and a simulated task end to end.
 
 ``rigvid imitate "COMMAND" --scene pour|SCENE_DIR [--out RUN_DIR] [--seed N] [adapter options]``
 runs every stage (video, filter, mask, depth, track, grasp, plan; skills/pipeline.py, the
 adapters of skills/adapters.py) and writes their artifacts; ``rigvid imitate --from-stage
-STAGE RUN_DIR`` re-runs from STAGE on the artifacts already there, with the recorded adapters. ``rigvid demo`` runs imitate on the pour scene, executes the plan
-on sim-xarm7 in the same scene (lockstep, the can physically grasped and carried), checks
-the task's success and saves an image strip of the run. Stage progress goes to stderr.
+STAGE RUN_DIR`` re-runs from STAGE on the artifacts already there, with the recorded adapters. ``rigvid demo --task T --robot R`` runs imitate on a simulated task's scene, executes the
+plan on the simulated robot in the same scene (lockstep, the object physically grasped and
+carried), checks the task's success and saves an image strip of the run (skills/demo.py). Stage progress goes to stderr.
 """
 from __future__ import annotations
 
@@ -29,7 +29,8 @@ def register(sub) -> None:
     )
     p.add_argument("target", metavar="COMMAND_OR_RUN_DIR", help='the task command (e.g. "pour water on the plant"), '
                    "or with --from-stage the run folder")
-    p.add_argument("--scene", default="pour", help="pour (simulated, default) or an RGB-D scene folder")
+    p.add_argument("--scene", default="pour", help="a simulated task (default pour; rigvid tasks) or an RGB-D scene "
+                   "folder")
     p.add_argument("--out", type=Path, help="run folder (default: rigvid-runs/<scene>-<UTC time>)")
     p.add_argument("--seed", type=int, default=0, help="demonstration seed, and the seed of the random fits (default 0)")
     p.add_argument("--from-stage", metavar="STAGE", help="re-run from STAGE on the run folder COMMAND_OR_RUN_DIR")
@@ -40,14 +41,17 @@ def register(sub) -> None:
 
     d = sub.add_parser(
         "demo",
-        help="the end-to-end pour demo on the simulated xArm7 (offline, CPU)",
+        help="a task end to end on a simulated robot (default: pour on sim-xarm7; offline, CPU)",
         description="Simulated demonstration -> filter -> mask -> depth -> CPU tracker -> grasp -> plan -> execution on "
-        "sim-xarm7 in the same MuJoCo scene -> success check (the spout above the plant) -> summary and image strip.",
+        "the simulated robot in the same MuJoCo scene -> the task's success check -> summary and image strip. "
+        "Tasks and their robots: rigvid tasks.",
     )
+    d.add_argument("--task", default="pour", help="the task (default pour; rigvid tasks lists them)")
+    d.add_argument("--robot", help="the simulated robot (default: the task's first, e.g. sim-xarm7)")
     d.add_argument("--seed", type=int, default=0, help="demonstration seed (default 0)")
-    d.add_argument("--out", type=Path, help="run folder (default: rigvid-runs/demo-<UTC time>)")
-    d.add_argument("--perturb", choices=("push", "twist"), help="perturb the execution part-way through the pour: push "
-                   "shoves the arm, twist turns the can in the grasp (the closed loop detects and recovers)")
+    d.add_argument("--out", type=Path, help="run folder (default: rigvid-runs/demo-<task>-<UTC time>)")
+    d.add_argument("--perturb", choices=("push", "twist"), help="perturb the execution part-way through the task: push "
+                   "shoves the arm, twist turns the object in the grasp (the closed loop detects and recovers)")
     d.add_argument("--open-loop", action="store_true", help="execute without live tracking (no deviation detection or recovery)")
     d.add_argument("--json", action="store_true", help="print one JSON object")
     d.set_defaults(func=demo_command)
@@ -152,7 +156,7 @@ def _imitate(args, run_dir: Path | None, t0: float) -> tuple[Path, dict]:
         return ctx.run_dir, run_stages(ctx, first=args.from_stage, last=last, on_stage=_stage_printer(t0),
                                        progress=_progress)
     folder = run_dir or _default_dir(Path(args.scene).name)
-    scene = open_scene(args.scene, folder, args.seed)
+    scene = open_scene(args.scene, folder, args.seed, args.robot)
     has_mask = (not scene.simulated) and scene.frame0().mask is not None
     choices = choices_from_options(opts, scene.simulated, has_mask)
     ctx = new_run(folder, args.target, scene, args.seed, choices, last=last)
@@ -173,55 +177,22 @@ def imitate_command(args) -> int:
 
 
 def demo_command(args) -> int:
+    from rigvid.skills.demo import run_demo
+
     t0 = time.perf_counter()
-    args.target, args.scene, args.mask, args.from_stage = "pour water on the plant", "pour", None, None
-    run_dir, stages = _imitate(args, args.out or _default_dir("demo"), t0)
-    from rigvid.skills.pipeline import load_run
-
-    print(f"[{time.perf_counter() - t0:6.1f} s] execute on sim-xarm7 ...", file=sys.stderr, flush=True)
-    t_exec = time.perf_counter()
-    from rigvid.skills.demo_execution import execute_demo
-
-    executed = execute_demo(run_dir, load_run(run_dir).task, perturb=args.perturb, closed_loop=not args.open_loop, seed=args.seed)
-    run = executed["run"]
-    track = stages["track"]
-    check = executed["check"]
-    success = bool(check.success and executed["run"]["ok"])
-    summary = {
-        "success": success,
-        "tracker_hz": round(track["tracker_hz"], 1),
-        "rollout_trans_err_mm": round(track["trans_err_mm_rms"], 3),
-        "rollout_rot_err_deg": round(track["rot_err_deg_rms"], 3),
-        "rollout_trans_err_mm_max": round(track["trans_err_mm_max"], 3),
-        "rollout_rot_err_deg_max": round(track["rot_err_deg_max"], 3),
-        "depth_rel_err_on_object": round(stages["depth"]["object_rel_err_median"], 5),
-        "grasp": stages["grasp"]["source"],
-        "execution_ok": executed["run"]["ok"],
-        "execution_state": executed["run"]["state"],
-        "execution_message": run["message"],
-        "closed_loop": not args.open_loop,
-        "perturbations": executed["perturbations"],
-        "deviations_detected": run.get("deviations_detected", 0),
-        "backtracks": run.get("backtracks", 0),
-        "realignments": run.get("realignments", 0),
-        "detection_latency_frames_max": run.get("detection_latency_frames_max"),
-        **check.to_dict(),
-        "duration_s": round(time.perf_counter() - t0, 2),
-        "stage_s": {**{k: v["seconds"] for k, v in stages.items()}, "execute": round(time.perf_counter() - t_exec, 3)},
-        "seed": args.seed,
-        "run_dir": str(run_dir),
-        "strip": str(run_dir / "execution_strip.png"),
-    }
-    summary["success"] = success
-    (run_dir / "summary.json").write_text(json.dumps(summary, indent=2))
+    run_dir = args.out or _default_dir(f"demo-{args.task}")
+    summary = run_demo(run_dir, args.task, args.robot, args.seed, perturb=args.perturb, closed_loop=not args.open_loop,
+                       on_stage=_stage_printer(t0), progress=_progress)
     if args.json:
-        print(json.dumps(summary))
-    else:
-        print(f"{'SUCCESS' if success else 'FAILURE'}: spout {check.horizontal_m * 1e3:.0f} mm from the plant's axis, "
-              f"{check.above_foliage_m * 1e3:.0f} mm above the foliage")
+        print(json.dumps(summary, default=float))
+        return 0 if summary["success"] else 1
+    verdict = "SUCCESS" if summary["success"] else f"FAILURE at {summary['failed_stage']}"
+    print(f"{verdict}: {summary['message']}")
+    if "tracker_hz" in summary:
         print(f"tracker {summary['tracker_hz']} Hz, rollout error {summary['rollout_trans_err_mm']} mm / "
-              f"{summary['rollout_rot_err_deg']} deg RMS vs sim truth; depth {summary['depth_rel_err_on_object'] * 100:.2f} % on the object")
-        print(f"{summary['duration_s']} s; run folder {run_dir}; strip {summary['strip']}")
-    if not success and not args.json:
-        raise RigvidError(f"the demo did not succeed (see {run_dir / 'execution.json'})")
-    return 0 if success else 1
+              f"{summary['rollout_rot_err_deg']} deg RMS vs sim truth; depth "
+              f"{summary['depth_rel_err_on_object'] * 100:.2f} % on the object")
+    print(f"{summary['duration_s']} s; run folder {run_dir}" + (f"; strip {summary['strip']}" if "strip" in summary else ""))
+    if not summary["success"]:
+        raise RigvidError(f"the demo did not succeed (see {Path(run_dir) / 'summary.json'})")
+    return 0

@@ -8,6 +8,7 @@ from pathlib import Path
 
 from rigvid.drivers.errors import RigvidError
 from rigvid.runtime.commands.robot_args import add_robot_arguments, robot_options
+from rigvid.skills.tasks import TASKS
 
 
 def register(sub) -> None:
@@ -51,8 +52,8 @@ def register(sub) -> None:
     r.add_argument("--track", metavar="CAMERA", help="closed loop: track the object live in this camera's frames, detect "
                    "deviations from the plan and recover (backtrack / re-align); needs --mesh or --scene")
     r.add_argument("--mesh", type=Path, help="the tracked object's mesh (.ply, .obj, .stl; metres, the rollout's object frame)")
-    r.add_argument("--scene", choices=("pour",), help="sim only: run in a task scene instead of the robot's bare one "
-                   "(with --track, the scene's object is tracked)")
+    r.add_argument("--scene", choices=tuple(TASKS), help="sim only: run in a task's scene instead of the robot's bare "
+                   "one (rigvid tasks; with --track, the task's active object is tracked)")
     r.add_argument("--seed", type=int, default=0, help="seed of the --scene (default 0; use the plan's)")
     r.add_argument("--json", action="store_true")
     r.set_defaults(func=run_command)
@@ -206,9 +207,9 @@ def _scene_and_mesh(args):
     if args.scene is not None:
         if registry.entry(args.robot).kind != "sim":
             raise RigvidError(f"--scene is for simulated robots only; {args.robot} is real hardware")
-        from rigvid.skills.pour import pour_task
+        from rigvid.skills.tasks import make_task
 
-        task = pour_task(args.seed)
+        task = make_task(args.scene, args.seed, args.robot)
     if args.mesh is not None:
         from rigvid.skills.scene import load_mesh
 
@@ -216,7 +217,7 @@ def _scene_and_mesh(args):
     elif task is not None:
         from rigvid.skills.objects import part_mesh
 
-        mesh = part_mesh(task.can.model)
+        mesh = part_mesh(task.active_model)
     if args.track and mesh is None:
         raise RigvidError("--track needs the object's mesh: --mesh FILE (or --scene for a simulated task)")
     if not args.track and args.mesh is not None:

@@ -1,0 +1,54 @@
+"""The task library: every simulated task by name, the robots it runs on and its success target.
+
+``rigvid tasks`` lists this table, ``rigvid demo --task NAME --robot ROBOT`` and ``rigvid eval``
+build tasks from it. A task is added here with the dotted path of its factory
+``(seed, robot) -> SimTask`` (skills/task.py); nothing else in the runtime changes.
+"""
+from __future__ import annotations
+
+import importlib
+from dataclasses import dataclass
+
+from rigvid.drivers.errors import ValidationError
+
+
+@dataclass(frozen=True)
+class TaskEntry:
+    """One task: what it is, its factory, and per robot the success target over 10 seeds."""
+
+    name: str
+    summary: str
+    factory: str  # "module:function", called as function(seed=..., robot=...)
+    targets: dict[str, int]  # robot -> successes required out of 10 (the first robot is the default)
+    paper: dict[str, str]  # robot -> the paper's result on real hardware (filtered Kling v1.6 videos)
+    bimanual: bool = False
+
+    @property
+    def robots(self) -> tuple[str, ...]:
+        return tuple(self.targets)
+
+    @property
+    def default_robot(self) -> str:
+        return self.robots[0]
+
+
+TASKS: dict[str, TaskEntry] = {e.name: e for e in (
+    TaskEntry("pour", "pour water on the plant: the can's spout above the plant at the end",
+              "rigvid.skills.pour:pour_task", {"sim-xarm7": 9}, {"sim-xarm7": "10/10"}),
+)}
+
+
+def task_entry(name: str) -> TaskEntry:
+    if name not in TASKS:
+        raise ValidationError(f"unknown task {name!r}; tasks: {', '.join(TASKS)} (rigvid tasks)")
+    return TASKS[name]
+
+
+def make_task(name: str, seed: int = 0, robot: str | None = None):
+    """The task ``name`` for ``seed`` on ``robot`` (default: the task's first robot)."""
+    entry = task_entry(name)
+    robot = robot or entry.default_robot
+    if robot not in entry.targets:
+        raise ValidationError(f"task {name!r} runs on {', '.join(entry.robots)}, not on {robot!r}")
+    module, function = entry.factory.split(":")
+    return getattr(importlib.import_module(module), function)(seed=seed, robot=robot)
