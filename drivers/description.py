@@ -28,6 +28,21 @@ class GripperDescription:
     max_force: float
     #: Links whose geometry touches the object (high friction in the sim).
     pad_links: tuple[str, str]
+    #: How far the pads' tips lie beyond the TCP along the approach axis (m): grasp samplers put
+    #: their grasp origin between the fingertips, a plan holds the TCP.
+    fingertip_beyond_tcp_m: float = 0.0
+    #: In the TCP frame: the approach (palm towards the fingertips) and the jaws' closing axis.
+    approach_axis: tuple[float, float, float] = (0.0, 0.0, 1.0)
+    closing_axis: tuple[float, float, float] = (0.0, 1.0, 0.0)
+
+    @property
+    def T_tcp_grasp(self) -> np.ndarray:
+        """The grasp frame of grasp samplers (z approach, y closing, origin between the fingertips) in the TCP frame."""
+        z, y = np.asarray(self.approach_axis, float), np.asarray(self.closing_axis, float)
+        T = np.eye(4)
+        T[:3, :3] = np.column_stack([np.cross(y, z), y, z])
+        T[:3, 3] = self.fingertip_beyond_tcp_m * z
+        return T
 
     def finger_q(self, width: float) -> float:
         return self.finger_q_closed + 0.5 * float(np.clip(width, self.width_min, self.width_max))

@@ -322,9 +322,13 @@ class Executive:
             self._cycle()
         return True
 
+    def idle(self) -> bool:
+        """No command waiting and no activity: the last one ended (IDLE or a stop state)."""
+        return self._commands.empty() and self.activity is None and self.state not in _MOTION
+
     def wait_idle(self, timeout_s: float) -> bool:
         """Lockstep helper: run until the current activity ends (IDLE or a stop state)."""
-        return self.run(lambda: self._commands.empty() and self.activity is None and self.state not in _MOTION, timeout_s)
+        return self.run(self.idle, timeout_s)
 
     def _sync_to_arm(self) -> None:
         """Start from where the arm is: hold its measured position (the arm must be connected)."""

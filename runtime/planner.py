@@ -91,7 +91,8 @@ def build_plan(
     sample_dt = 1.0 / options.sample_rate_hz
 
     T_grasp = T_base_ee[0]
-    T_pre = T_grasp @ make_T(t=(0.0, 0.0, -grasp.approach_m))
+    approach = np.asarray(description.gripper.approach_axis if description.gripper else (0.0, 0.0, 1.0), float)
+    T_pre = T_grasp @ make_T(t=-grasp.approach_m * approach)
     _check_workspace(T_pre[None], safety, "pre-grasp pose")
     model = description.pinocchio_model
     ik_cfg = IKConfig()
@@ -125,7 +126,7 @@ def build_plan(
         tail.append(GripperStep("release", "open", open_width, None, options.grasp_dwell_s))
         if options.retreat_m > 0:
             T_end = follow_T[-1]
-            tail.append(_sampled("retreat", linear_path(T_end, T_end @ make_T(t=(0.0, 0.0, -options.retreat_m)), sample_dt, cart)))
+            tail.append(_sampled("retreat", linear_path(T_end, T_end @ make_T(t=-options.retreat_m * approach), sample_dt, cart)))
 
     # Dry run; slow the follow step down while joints saturate, as long as slowing down helps.
     previous = None

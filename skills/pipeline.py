@@ -56,15 +56,12 @@ from rigvid.skills.rgbd import m_to_mm_u16, mm_u16_to_m
 from rigvid.skills.scene import SceneSource, open_scene
 
 STAGES = ("video", "filter", "mask", "depth", "track", "grasp", "plan")
-#: The xArm gripper's pad tips lie this far beyond its TCP along the tool z axis (pad centre 12 mm
-#: behind the TCP, pads 50 mm tall); the sampler's grasp origin is between the fingertips.
-FINGERTIP_BEYOND_TCP_M = 0.013
 #: Pixels per frame in the depth alignment fit (two unknowns; more only costs time).
 DEPTH_FIT_POINTS = 4000
 #: Speed factors tried in turn by the plan stage (fractions of the fastest allowed timing).
 PLAN_SPEED_FACTORS = (1.0, 0.6)
-#: A parallel-jaw grasp turned 180 deg about the tool z axis holds the same way; the plan stage
-#: tries it when the sampled orientation cannot be followed (a different wrist configuration).
+#: A parallel-jaw grasp turned 180 deg about its approach (the grasp frame's z axis) holds the same
+#: way; the plan stage tries it when the sampled orientation cannot be followed (another wrist configuration).
 JAW_FLIP = np.diag([-1.0, -1.0, 1.0, 1.0])
 #: Relative difference of aspect ratios (width / height) up to which a video is resized to the scene image.
 ASPECT_TOLERANCE = 0.01
@@ -435,17 +432,19 @@ def stage_grasp(ctx: RunContext) -> dict:
     frame = ctx.scene.frame0()
     depth0, K = frame.depth_m, frame.K
     T_cam_obj0 = rollout.T_cam_obj[0]
-    to_tcp = make_T(t=(0.0, 0.0, -FINGERTIP_BEYOND_TCP_M))
+    T_tcp_grasp = _robot(ctx).gripper.T_tcp_grasp  # the sampler's grasp frame on this robot's TCP
+    to_tcp = invert(T_tcp_grasp)
     hint = ctx.scene.grasp_hint()
     if hint is not None:
         sampled, info = hinted_grasps(hint, T_cam_obj0, depth0, mask, K, ctx.seed)
         ranked = [invert(T_cam_obj0) @ T @ to_tcp for T in sampled]
+        nominal = hint.T_obj_nominal @ make_T(T_tcp_grasp[:3, :3].T)  # tool z approach, y closing -> the TCP's axes
         if ranked:
             source = f"CPU antipodal sampler on frame 0, {hint.name} region, most top-down"
         else:
-            ranked = [hint.T_obj_nominal]
+            ranked = [nominal]
             source = f"FALLBACK: the object model's nominal {hint.name} grasp (sampler found none on the {hint.name})"
-        alternatives = ranked[1:] + ([hint.T_obj_nominal] if sampled else [])
+        alternatives = ranked[1:] + ([nominal] if sampled else [])
         note = f"the last is the model's nominal {hint.name} grasp"
     else:
         cands, info = frame0_grasps(ctx.choices.grasp, ctx.scene.image(), depth0, mask, K, ctx.seed)
@@ -465,7 +464,7 @@ def stage_grasp(ctx: RunContext) -> dict:
         "T_obj_ee": [T.tolist() for T in alternatives]})
     if hint is None:
         return {"source": source, "alternatives": len(alternatives), **info}
-    dt, _ = pose_error(hint.T_obj_nominal, ranked[0])
+    dt, _ = pose_error(nominal, ranked[0])
     return {"source": source, "offset_from_nominal_mm": float(dt * 1e3), "alternatives": len(alternatives), **info}
 
 
@@ -515,15 +514,18 @@ def stage_plan(ctx: RunContext) -> dict:
     alt_path = ctx.path("grasp_alternatives.json")
     alternatives = json.loads(alt_path.read_text())["T_obj_ee"] if alt_path.is_file() else []
     release = bool(ctx.scene.simulated and ctx.task.release)  # a placing task lets go at the end
+    retreat = getattr(ctx.task, "retreat_m", PlanOptions.retreat_m) if release else PlanOptions.retreat_m
     grasps = [("grasp.json", grasp.T_obj_ee)] + [(f"alternative {i + 1}", np.array(T)) for i, T in enumerate(alternatives)]
+    T_tcp_grasp = desc.gripper.T_tcp_grasp if desc.gripper else np.eye(4)
+    jaw_flip = T_tcp_grasp @ JAW_FLIP @ invert(T_tcp_grasp)  # about the approach axis, in the TCP frame
     errors = []
     for which, T_obj_ee in grasps:
-        for jaws, T_flip in (("as sampled", np.eye(4)), ("turned 180 deg about the tool axis", JAW_FLIP)):
+        for jaws, T_flip in (("as sampled", np.eye(4)), ("turned 180 deg about the tool axis", jaw_flip)):
             for speed in PLAN_SPEED_FACTORS:
                 candidate = dataclasses.replace(grasp, T_obj_ee=T_obj_ee @ T_flip)
                 try:
                     plan, report = build_plan(rollout, T_base_cam, candidate, desc, safety,
-                                              PlanOptions(speed_factor=speed, release=release),
+                                              PlanOptions(speed_factor=speed, release=release, retreat_m=retreat),
                                               provenance={**provenance, "grasp": which, "jaws": jaws})
                 except ValidationError as exc:
                     errors.append(f"{which}, jaws {jaws}, speed {speed}: {exc}")

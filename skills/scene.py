@@ -120,12 +120,18 @@ class SimTaskScene:
         cam = next(c for c in scene.cameras if c.name == self.task.camera)
         intr = cam.intrinsics
         return CalibrationFile(
-            mode=EYE_TO_HAND, T=invert(scene.arms[0].T_world_base) @ cam.T_world_cam,
+            mode=EYE_TO_HAND, T=invert(self._placement().T_world_base) @ cam.T_world_cam,
             camera=Camera(K=intr.K, dist=np.zeros(5), width=intr.width, height=intr.height),
             metadata={"source": f"simulator ground truth ({self.task.name} scene, {self.task.camera} camera)"})
 
     def robot(self):
-        return self.task.scene().arms[0].description
+        return self._placement().description
+
+    def _placement(self):
+        """The scene's arm that performs the task: ``task.arm`` (one arm of a bimanual pair), else the first."""
+        arms = self.task.scene().arms
+        key = getattr(self.task, "arm", None)
+        return next(a for a in arms if a.key == key) if key else arms[0]
 
     def truth(self, with_depth: bool = False) -> SceneTruth:
         if not with_depth:
@@ -192,6 +198,9 @@ def open_scene(spec: str, run_dir: Path, seed: int = 0, robot: str | None = None
 
     if spec in TASKS:
         return SimTaskScene(make_task(spec, seed, robot), run_dir)
+    name, _, arm = spec.partition(":")
+    if arm and name in TASKS and TASKS[name].bimanual:  # one arm's part of a bimanual task, e.g. "shoes:left"
+        return SimTaskScene(make_task(name, seed, robot).arm_view(arm), run_dir)
     path = Path(spec)
     if not path.is_dir():
         raise ValidationError(

@@ -13,6 +13,10 @@ Conventions (world frame: z up, table top at z = 0):
 * :meth:`SimTask.demonstration` is a plausible human demonstration: T_world_obj per video
   frame for every object that moves in it (the active object among them), rendered
   kinematically (no hand) into the task's video.
+* A bimanual task (its registry entry says so) is one scene with an object per arm; its
+  ``arm_view(key)`` is the single-arm ``SimTask`` of one arm (its object, and ``arm = key``:
+  the scene's arm that performs it; single-arm tasks need no ``arm``), which the front end
+  runs once per arm (skills/bimanual_demo.py).
 * :meth:`SimTask.check` reads the simulated world after execution (and
   ``SETTLE_S`` of the arm holding still, so a released object has landed) and says whether
   the task succeeded, with the measurements that decided it (:class:`TaskCheck`).
@@ -36,7 +40,7 @@ class GraspHint:
 
     name: str
     region_obj: tuple[np.ndarray, np.ndarray]  # (lo, hi) corners, metres, object frame
-    T_obj_nominal: np.ndarray  # the fallback grasp (TCP in the object frame)
+    T_obj_nominal: np.ndarray  # the fallback grasp: TCP in the object frame, tool axes z approach, y closing
     config: GraspConfig
 
 
@@ -59,6 +63,7 @@ class SimTask(Protocol):
     seed: int
     robot: str  # the simulated robot it runs on, e.g. "sim-xarm7"
     release: bool  # the plan opens the gripper and retreats at the end (placing tasks); else it holds
+    # optional ``retreat_m``: how far a releasing plan backs off along the approach (default the planner's 0.10 m)
 
     @property
     def command(self) -> str:
@@ -91,3 +96,11 @@ class SimTask(Protocol):
 
     def check(self, world) -> TaskCheck:
         """The success check on a simulated world (``SimWorld``) as it is now."""
+
+
+def task_scene(base, camera, q_init=None):
+    """``base`` (a SceneSpec) with ``camera`` as its only camera and, given ``q_init``, every arm starting there."""
+    import dataclasses
+
+    arms = base.arms if q_init is None else [dataclasses.replace(a, q_init=np.array(q_init, float)) for a in base.arms]
+    return dataclasses.replace(base, cameras=[camera], arms=arms)

@@ -34,7 +34,17 @@ class TaskEntry:
 
 TASKS: dict[str, TaskEntry] = {e.name: e for e in (
     TaskEntry("pour", "pour water on the plant: the can's spout above the plant at the end",
-              "rigvid.skills.pour:pour_task", {"sim-xarm7": 9}, {"sim-xarm7": "10/10"}),
+              "rigvid.skills.pour:pour_task", {"sim-xarm7": 9, "sim-aloha": 8},
+              {"sim-xarm7": "10/10", "sim-aloha": "8/10"}),
+    TaskEntry("lift_lid", "lift lid: the lid no longer touching the pot, its lowest point above the rim",
+              "rigvid.skills.lift_lid:lift_lid_task", {"sim-xarm7": 8}, {"sim-xarm7": "8/10"}),
+    TaskEntry("place_spatula", "place spatula: the spatula head in the pan (thin, partly occluded) at the end",
+              "rigvid.skills.place_spatula:place_spatula_task", {"sim-xarm7": 9}, {"sim-xarm7": "9/10"}),
+    TaskEntry("sweep_trash", "sweep trash: the trash touching the dustpan base at the end (precise brush alignment)",
+              "rigvid.skills.sweep_trash:sweep_trash_task", {"sim-xarm7": 7}, {"sim-xarm7": "7/10"}),
+    TaskEntry("shoes", "put the shoes into the box: both arms, one shoe each, both shoes inside the box at the end",
+              "rigvid.skills.shoes:shoes_task", {"sim-aloha-bimanual": 7},
+              {"sim-aloha-bimanual": "shown (no success rate given)"}, bimanual=True),
 )}
 
 

@@ -19,6 +19,9 @@ A_MAX = 5.0
 J_MAX = 100.0
 #: A ready pose above the table, gripper pointing forward and slightly down.
 HOME_Q = np.array([0.0, 0.0, 0.0, 0.0, 0.5, 0.0])
+#: The pads' tips beyond ee_gripper_link along its x axis (vx300s.urdf: the pad boxes end 45 mm past
+#: fingers_link, ee_gripper_link sits 38.5 mm past it).
+FINGERTIP_BEYOND_TCP_M = 0.0065
 
 
 def vx300s() -> RobotDescription:
@@ -41,6 +44,9 @@ def vx300s() -> RobotDescription:
             width_max=0.072,
             max_force=15.0,
             pad_links=("left_finger_link", "right_finger_link"),
+            fingertip_beyond_tcp_m=FINGERTIP_BEYOND_TCP_M,
+            approach_axis=(1.0, 0.0, 0.0),  # the gripper points along ee_gripper_link's x axis
+            closing_axis=(0.0, 1.0, 0.0),
         ),
         sim=SimTuning(kp=300.0, damping_ratio=1.0, armature=0.02),
     )

@@ -24,6 +24,8 @@ A_MAX = 20.0
 J_MAX = 500.0
 HOME_Q = np.array([0.0, -0.3, 0.0, 0.8, 0.0, 1.1, 0.0])
 GRIPPER_STROKE_M = 0.085
+#: The pads' tips beyond the TCP along the flange z axis (pad centre 12 mm behind the TCP, pads 50 mm tall).
+FINGERTIP_BEYOND_TCP_M = 0.013
 
 
 def example_robot_data_urdf() -> Path:
@@ -101,6 +103,7 @@ def xarm7(tcp_offset: float = DEFAULT_TCP_OFFSET_M) -> RobotDescription:
             width_max=GRIPPER_STROKE_M,
             max_force=25.0,
             pad_links=("left_finger", "right_finger"),
+            fingertip_beyond_tcp_m=FINGERTIP_BEYOND_TCP_M,
         ),
         sim=SimTuning(kp=3000.0, damping_ratio=1.0, armature=0.1),
     )

@@ -50,7 +50,7 @@ def tasks_command(args) -> int:
         return 0
     for r in rows:
         robots = ", ".join(f"{robot} (target {k}/10)" for robot, k in r["targets"].items())
-        print(f"{r['task']:10s} {r['summary']}\n{'':10s} robots: {robots}")
+        print(f"{r['task']:14s} {r['summary']}\n{'':14s} robots: {robots}")
     return 0
 
 

@@ -10,7 +10,7 @@ tcp:
   manual_speed_m_s: 0.25
   auto_speed_m_s: 0.4
   auto_angular_speed_rad_s: 2.0
-  auto_acceleration_m_s2: 1.5
+  auto_acceleration_m_s2: 1.0  # 1.5 outran the joints (4 rad/s^2): the downward gripper moves ~3.4 rad/m
   auto_angular_acceleration_rad_s2: 6.0
 table:
   z_m: 0.0

@@ -2,9 +2,9 @@
 
 JSON with the key ``T_obj_ee`` (4x4 nested list, metres: the TCP pose in the object
 frame while grasped) and optionally ``approach_m`` (pre-grasp distance back along the
-tool z axis), ``open_width_m``, ``close_width_m`` and ``force_n`` for the gripper, and
-``metadata``. Retargeting composes it with the object's poses: T_base_ee(t) =
-T_base_obj(t) · T_obj_ee.
+gripper's approach axis: the TCP's z on the xArm, x on the ViperX), ``open_width_m``,
+``close_width_m`` and ``force_n`` for the gripper, and ``metadata``. Retargeting composes
+it with the object's poses: T_base_ee(t) = T_base_obj(t) · T_obj_ee.
 """
 from __future__ import annotations
 
