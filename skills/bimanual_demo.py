@@ -25,6 +25,8 @@ STRIP_PERIOD_S = 1.0
 
 def run_bimanual_demo(run_dir: Path, task_name: str, robot: str | None, seed: int, on_stage=None, progress=None) -> dict:
     """Front end per arm, coordinated execution, check; a summary like ``run_demo``'s (failed_stage on failure)."""
+    from rigvid.runtime.bimanual import TimingError
+    from rigvid.skills.demo import failure_summary, verdict
     from rigvid.skills.pipeline import new_run, run_stages
     from rigvid.skills.scene import open_scene
 
@@ -44,26 +46,19 @@ def run_bimanual_demo(run_dir: Path, task_name: str, robot: str | None, seed: in
             stages[arm] = run_stages(new_run(run_dir / arm, scene.task.command, scene, seed), on_stage=seen,
                                      progress=progress)
         except RigvidError as exc:
-            return _failure(current[0], f"{arm} arm: {exc}", robot or "")
+            return failure_summary(current[0], f"{arm} arm: {exc}", robot or "")
     if on_stage is not None:
         on_stage("execute", "start")
     t_exec = time.perf_counter()
-    from rigvid.runtime.bimanual import TimingError
-
     try:
         executed = execute_bimanual(run_dir, task)
     except TimingError as exc:  # the two plans cannot run together: a planning failure
-        return _failure("plan", str(exc), task.robot)
+        return failure_summary("plan", str(exc), task.robot)
     except RigvidError as exc:
-        return _failure("execute", str(exc), task.robot)
+        return failure_summary("execute", str(exc), task.robot)
     run, check = executed["run"], executed["check"]
-    failed = None if run["ok"] and check.success else ("execute" if not run["ok"] else "check")
     return {
-        "success": failed is None,
-        "failed_stage": failed,
-        "message": run["message"] if not run["ok"] else check.summary(),
-        "robot": task.robot,
-        "check_summary": check.summary(),
+        **verdict(run, check, task.robot),
         **check.to_dict(),
         "execution_ok": run["ok"],
         "timing": run["timing"],
@@ -129,7 +124,3 @@ def execute_bimanual(run_dir: Path, task) -> dict:
     write_strip(strip, run_dir / "execution_strip.png", n=min(8, len(frames)))
     (run_dir / "execution.json").write_text(json.dumps({"run": report, "check": check.to_dict()}, indent=2, default=float))
     return {"run": report, "check": check}
-
-
-def _failure(stage: str, message: str, robot: str) -> dict:
-    return {"success": False, "failed_stage": stage, "message": message, "robot": robot}

@@ -59,23 +59,18 @@ def _single_arm(run_dir: Path, task_name: str, robot: str | None, seed: int, per
         ctx = new_run(run_dir, scene.task.command, scene, seed)
         stages = run_stages(ctx, on_stage=stage_seen, progress=progress)
     except RigvidError as exc:
-        return _failure(current[0], str(exc), robot or "")
+        return failure_summary(current[0], str(exc), robot or "")
     task = ctx.task
     stage_seen("execute", "start")
     t_exec = time.perf_counter()
     try:
         executed = execute_demo(run_dir, task, perturb=perturb, closed_loop=closed_loop, seed=seed)
     except RigvidError as exc:
-        return _failure("execute", str(exc), task.robot, stages)
+        return failure_summary("execute", str(exc), task.robot, stages)
     run, check = executed["run"], executed["check"]
-    failed = None if run["ok"] and check.success else ("execute" if not run["ok"] else "check")
     track = stages["track"]
     return {
-        "success": failed is None,
-        "failed_stage": failed,
-        "message": run["message"] if not run["ok"] else check.summary(),
-        "robot": task.robot,
-        "check_summary": check.summary(),
+        **verdict(run, check, task.robot),
         "tracker_hz": round(track["tracker_hz"], 1),
         "rollout_trans_err_mm": round(track["trans_err_mm_rms"], 3),
         "rollout_rot_err_deg": round(track["rot_err_deg_rms"], 3),
@@ -98,6 +93,15 @@ def _single_arm(run_dir: Path, task_name: str, robot: str | None, seed: int, per
     }
 
 
-def _failure(stage: str, message: str, robot: str, stages: dict | None = None) -> dict:
+def verdict(run: dict, check, robot: str) -> dict:
+    """Success, the failing stage (``execute``: the run did not end IDLE; ``check``: the task failed) and why."""
+    failed = None if run["ok"] and check.success else ("execute" if not run["ok"] else "check")
+    return {"success": failed is None, "failed_stage": failed,
+            "message": run["message"] if not run["ok"] else check.summary(), "robot": robot,
+            "check_summary": check.summary()}
+
+
+def failure_summary(stage: str, message: str, robot: str, stages: dict | None = None) -> dict:
+    """The summary of a trial that failed at ``stage``."""
     return {"success": False, "failed_stage": stage, "message": message, "robot": robot,
             "stage_s": {k: v["seconds"] for k, v in (stages or {}).items()}}
