@@ -58,8 +58,8 @@ def run_bimanual_demo(run_dir: Path, task_name: str, robot: str | None, seed: in
         return failure_summary("execute", str(exc), task.robot)
     run, check = executed["run"], executed["check"]
     return {
+        **check.to_dict(),  # the check's measurements; its "success" is overridden by the verdict's
         **verdict(run, check, task.robot),
-        **check.to_dict(),
         "execution_ok": run["ok"],
         "timing": run["timing"],
         "measured_min_clearance_m": run["measured_min_clearance_m"],

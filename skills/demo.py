@@ -70,6 +70,7 @@ def _single_arm(run_dir: Path, task_name: str, robot: str | None, seed: int, per
     run, check = executed["run"], executed["check"]
     track = stages["track"]
     return {
+        **check.to_dict(),  # the check's measurements; its "success" is overridden by the verdict's
         **verdict(run, check, task.robot),
         "tracker_hz": round(track["tracker_hz"], 1),
         "rollout_trans_err_mm": round(track["trans_err_mm_rms"], 3),
@@ -87,7 +88,6 @@ def _single_arm(run_dir: Path, task_name: str, robot: str | None, seed: int, per
         "backtracks": run.get("backtracks", 0),
         "realignments": run.get("realignments", 0),
         "detection_latency_frames_max": run.get("detection_latency_frames_max"),
-        **check.to_dict(),
         "stage_s": {**{k: v["seconds"] for k, v in stages.items()}, "execute": round(time.perf_counter() - t_exec, 3)},
         "strip": str(run_dir / "execution_strip.png"),
     }

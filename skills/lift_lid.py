@@ -305,7 +305,7 @@ def check_lid(task: LiftLidTask, T_world_lid: np.ndarray, contacts: int,
     """Lifted: no lid-pot contact and the lid's lowest point at least LIFT_MARGIN_M above the rim."""
     T_pot = task.T_world_pot if T_world_pot is None else T_world_pot
     above = lowest_point_z(task.lid.model, T_world_lid) - (T_pot[2, 3] + task.pot.rim_z_m)
-    return LidCheck(contacts == 0 and above >= LIFT_MARGIN_M, contacts, float(above), T_world_lid[:3, 3].copy())
+    return LidCheck(bool(contacts == 0 and above >= LIFT_MARGIN_M), contacts, float(above), T_world_lid[:3, 3].copy())
 
 
 def lid_lifted(world, task: LiftLidTask) -> LidCheck:

@@ -245,7 +245,7 @@ def check_pour(task: PourTask, T_world_can: np.ndarray, T_world_plant: np.ndarra
     tip = T_world_can[:3, :3] @ task.can.spout_tip_obj + T_world_can[:3, 3]
     horizontal = float(np.linalg.norm(tip[:2] - T_plant[:2, 3]))
     above = float(tip[2] - (T_plant[2, 3] + task.plant.top_z_m))
-    return PourCheck(horizontal <= task.plant.radius_m and above > 0.0, tip, horizontal, above)
+    return PourCheck(bool(horizontal <= task.plant.radius_m and above > 0.0), tip, horizontal, above)
 
 
 def spout_above_plant(world, task: PourTask) -> PourCheck:

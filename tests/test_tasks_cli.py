@@ -68,3 +68,20 @@ def test_eval_of_the_bimanual_task_prints_one_json_object_and_keeps_the_arms_apa
     assert summary["measured_min_clearance_m"] > 0.0  # and, as they moved, the arms never overlapped
     for arm in ("left", "right"):
         assert (tmp_path / "shoes-sim-aloha-bimanual" / "seed0" / arm / "plan.json").is_file()
+
+
+def test_a_trial_succeeds_only_when_the_run_ended_idle_and_the_check_passed():
+    from rigvid.skills.demo import verdict
+
+    class Check:
+        def __init__(self, ok):
+            self.success = ok
+
+        def summary(self):
+            return "measured"
+
+    assert verdict({"ok": True, "message": "plan done"}, Check(True), "sim-xarm7")["success"] is True
+    v = verdict({"ok": False, "message": "protective stop"}, Check(True), "sim-xarm7")
+    assert v["success"] is False and v["failed_stage"] == "execute" and v["message"] == "protective stop"
+    v = verdict({"ok": True, "message": "plan done"}, Check(False), "sim-xarm7")
+    assert v["success"] is False and v["failed_stage"] == "check" and v["message"] == "measured"
