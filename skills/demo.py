@@ -25,9 +25,14 @@ def run_demo(run_dir: Path, task_name: str, robot: str | None = None, seed: int 
              closed_loop: bool = True, on_stage: Callable[[str, str], None] | None = None,
              progress: Callable[[int, int], None] | None = None) -> dict:
     """Run one trial into ``run_dir``; returns the summary (also written to summary.json)."""
+    from rigvid.drivers.errors import ValidationError
     from rigvid.skills.tasks import task_entry
 
     entry = task_entry(task_name)
+    if robot is not None and robot not in entry.targets:
+        raise ValidationError(f"task {task_name!r} runs on {', '.join(entry.robots)}, not on {robot!r}")
+    if entry.bimanual and (perturb is not None or not closed_loop):
+        raise ValidationError(f"task {task_name!r} is bimanual and runs open loop: --perturb and --open-loop do not apply")
     t0 = time.perf_counter()
     if entry.bimanual:
         from rigvid.skills.bimanual_demo import run_bimanual_demo

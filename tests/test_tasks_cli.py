@@ -35,6 +35,10 @@ def test_unknown_tasks_and_robots_are_refused_with_the_choices(capsys):
     assert "unknown task 'juggle'" in capsys.readouterr().err
     assert main(["eval", "--task", "pour", "--robot", "sim-aloha-bimanual", "--seeds", "1"]) != 0
     assert "runs on" in capsys.readouterr().err
+    assert main(["demo", "--task", "lift_lid", "--robot", "sim-aloha"]) != 0
+    assert "runs on sim-xarm7, not on 'sim-aloha'" in capsys.readouterr().err
+    assert main(["demo", "--task", "shoes", "--perturb", "push"]) != 0
+    assert "bimanual and runs open loop" in capsys.readouterr().err
     assert main(["eval", "--all", "--robot", "sim-xarm7"]) != 0
     assert main(["eval", "--task", "pour", "--seeds", "0"]) != 0
 
