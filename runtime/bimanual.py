@@ -302,11 +302,11 @@ class BimanualRun:
         while not all(ex.idle() for ex in self.executives.values()):
             self._tick()
             if clock.now() - t_begin > timeout_s:
-                return self._report({}, t_begin, t_begin, f"the moves to the start configurations took over {timeout_s} s")
+                return self._report({}, t_begin, f"the moves to the start configurations took over {timeout_s} s")
         bad = {k: ex.status for k, ex in self.executives.items() if ex.status.state != State.IDLE}
         if bad:
             k, st = next(iter(bad.items()))
-            return self._report({}, t_begin, t_begin, f"{k}: the move to the start ended {st.state.value}: {st.message}")
+            return self._report({}, t_begin, f"{k}: the move to the start ended {st.state.value}: {st.message}")
         t0 = clock.now() + 0.2  # the servos settle on the start configurations
         runs = {k: _ArmRun(k, self.plans[k], ex, self.grippers[k], t0 + self.timing.delays.get(k, 0.0))
                 for k, ex in self.executives.items()}
@@ -332,9 +332,9 @@ class BimanualRun:
                     r.ex.hold()
             self.hold(0.5)
         message = "; ".join(f"{r.key}: {r.failure}" for r in failed) if failed else "both plans done"
-        return self._report(runs, t_begin, t0, message, ok=not failed, min_clear=min_clear)
+        return self._report(runs, t0, message, ok=not failed, min_clear=min_clear)
 
-    def _report(self, runs: dict, t_begin: float, t0: float, message: str, ok: bool = False,
+    def _report(self, runs: dict, t0: float, message: str, ok: bool = False,
                 min_clear: float = np.inf) -> dict:
         clock = next(iter(self.executives.values())).clock
         return {

@@ -33,6 +33,10 @@ def aloha_bimanual_descriptions() -> dict:
     return {"left": vx300s(), "right": vx300s()}
 
 
+#: The xArm7 turned away (joint 1 at pi): out of a camera's view while a task's demonstration is filmed.
+XARM7_PARKED_Q = np.array([np.pi, -0.3, 0.0, 0.8, 0.0, 1.1, 0.0])
+
+
 def xarm7_scene(objects=(), full_resolution: bool = False) -> SceneSpec:
     """The xArm7 on a table with a stationary side camera, as in the paper's setup."""
     cam = femto_bolt("side", look_at(eye=(0.55, -1.15, 0.6), target=(0.4, 0.0, 0.2)), full_resolution)

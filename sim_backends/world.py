@@ -151,6 +151,20 @@ class SimWorld:
                             touched[pad_side].add(body)
         return touched
 
+    def contacts_between(self, a: str, b: str) -> list[tuple[int, int]]:
+        """(geom of object a, geom of object b) of every active contact between the two objects."""
+        body_a, body_b = self.index.objects[a], self.index.objects[b]
+        pairs = []
+        with self.lock:
+            for c in self.data.contact[: self.data.ncon]:
+                g1, g2 = int(c.geom1), int(c.geom2)
+                bodies = (int(self.model.geom_bodyid[g1]), int(self.model.geom_bodyid[g2]))
+                if bodies == (body_a, body_b):
+                    pairs.append((g1, g2))
+                elif bodies == (body_b, body_a):
+                    pairs.append((g2, g1))
+        return pairs
+
     def gripper_force(self, key: str) -> float:
         arm = self.index.arms[key]
         with self.lock:

@@ -29,8 +29,7 @@ def run_demo(run_dir: Path, task_name: str, robot: str | None = None, seed: int 
     from rigvid.skills.tasks import task_entry
 
     entry = task_entry(task_name)
-    if robot is not None and robot not in entry.targets:
-        raise ValidationError(f"task {task_name!r} runs on {', '.join(entry.robots)}, not on {robot!r}")
+    entry.robot_or_default(robot)
     if entry.bimanual and (perturb is not None or not closed_loop):
         raise ValidationError(f"task {task_name!r} is bimanual and runs open loop: --perturb and --open-loop do not apply")
     t0 = time.perf_counter()

@@ -76,11 +76,7 @@ def evaluate(task: str, robot: str | None, seeds: int, root: Path, first_seed: i
     from rigvid.skills.tasks import task_entry
 
     entry = task_entry(task)
-    robot = robot or entry.default_robot
-    if robot not in entry.targets:
-        from rigvid.drivers.errors import ValidationError
-
-        raise ValidationError(f"task {task!r} runs on {', '.join(entry.robots)}, not on {robot!r}")
+    robot = entry.robot_or_default(robot)
     folder = Path(root) / f"{task}-{robot}"
     args = [(str(folder / f"seed{s}"), task, robot, s) for s in range(first_seed, first_seed + seeds)]
     return summarize(task, robot, _run_trials(args, jobs, on_trial), entry.targets[robot])

@@ -38,7 +38,7 @@ from scipy.spatial.transform import Rotation
 
 from rigvid.drivers.frames import look_at, make_T
 from rigvid.runtime.trajectory.path import quintic
-from rigvid.sim_backends.robots import femto_bolt, xarm7_scene
+from rigvid.sim_backends.robots import femto_bolt, XARM7_PARKED_Q, xarm7_scene
 from rigvid.sim_backends.scene import SceneSpec
 from rigvid.skills.grasp_sampler import GraspConfig
 from rigvid.skills.objects import Part, PartModel, object_spec
@@ -52,8 +52,6 @@ POT_XY = (0.45, 0.0)
 #: Top camera: eye and look-at target (world, m), from -y and above the pot.
 CAMERA_EYE = (0.45, -0.46, 0.58)
 CAMERA_TARGET = (0.45, 0.0, 0.12)
-#: The xArm7 turned away (joint 1 at pi) while the demonstration is filmed: not in the lid's way.
-PARKED_Q = np.array([np.pi, -0.3, 0.0, 0.8, 0.0, 1.1, 0.0])
 #: Boxes approximating the pot's cylindrical wall (a closed ring: each box spans its arc).
 WALL_SEGMENTS = 16
 #: The lid counts as lifted when its lowest point is this far above the rim (m): clear of it, so a lid
@@ -196,7 +194,7 @@ class LiftLidTask:
             object_spec(self.lid.model, self.T_world_lid_start, free=True),
         ])
         camera = femto_bolt(CAMERA, look_at(eye=CAMERA_EYE, target=CAMERA_TARGET))
-        return task_scene(base, camera, PARKED_Q if parked else None)
+        return task_scene(base, camera, XARM7_PARKED_Q if parked else None)
 
     def demonstration_poses(self) -> np.ndarray:
         """T_world_lid at every video frame, (N, 4, 4)."""
@@ -287,19 +285,6 @@ class LidCheck:
         return f"lid {touching} ({self.contacts} contacts), lowest point {self.above_rim_m * 1e3:.0f} mm above the rim"
 
 
-def lid_pot_contacts(world) -> int:
-    """Active MuJoCo contacts between a lid geom and a pot geom (``world.data.contact``)."""
-    model = world.model
-    lid_body, pot_body = world.index.objects[LID], world.index.objects[POT]
-    n = 0
-    with world.lock:
-        for c in world.data.contact[: world.data.ncon]:
-            bodies = {int(model.geom_bodyid[c.geom1]), int(model.geom_bodyid[c.geom2])}
-            if bodies == {lid_body, pot_body}:
-                n += 1
-    return n
-
-
 def check_lid(task: LiftLidTask, T_world_lid: np.ndarray, contacts: int,
               T_world_pot: np.ndarray | None = None) -> LidCheck:
     """Lifted: no lid-pot contact and the lid's lowest point at least LIFT_MARGIN_M above the rim."""
@@ -310,4 +295,4 @@ def check_lid(task: LiftLidTask, T_world_lid: np.ndarray, contacts: int,
 
 def lid_lifted(world, task: LiftLidTask) -> LidCheck:
     """The task's success check on a simulated world (``SimWorld``): the lid and its contacts as they are now."""
-    return check_lid(task, world.object_pose(LID), lid_pot_contacts(world), world.object_pose(POT))
+    return check_lid(task, world.object_pose(LID), len(world.contacts_between(LID, POT)), world.object_pose(POT))

@@ -38,11 +38,10 @@ from scipy.spatial.transform import Rotation
 
 from rigvid.drivers.frames import look_at, make_T
 from rigvid.runtime.trajectory.path import quintic
-from rigvid.sim_backends.robots import femto_bolt, xarm7_scene
+from rigvid.sim_backends.robots import femto_bolt, XARM7_PARKED_Q, xarm7_scene
 from rigvid.sim_backends.scene import SceneSpec
-from rigvid.skills.grasp_sampler import GraspConfig
 from rigvid.skills.objects import Part, PartModel, object_spec
-from rigvid.skills.task import GraspHint, task_scene
+from rigvid.skills.task import HANDLE_GRASP_CONFIG, GraspHint, task_scene
 
 COMMAND = "place the spatula in the pan"
 SCENE_NAME = "place_spatula"
@@ -54,11 +53,6 @@ PAN_XY = (0.50, 0.02)
 #: Side camera: eye and look-at target (world, m).
 CAMERA_EYE = (0.42, -0.50, 0.22)
 CAMERA_TARGET = (0.42, 0.05, 0.02)
-#: The xArm7 turned away (joint 1 at pi) while the demonstration is filmed: not in the spatula's way.
-PARKED_Q = np.array([np.pi, -0.3, 0.0, 0.8, 0.0, 1.1, 0.0])
-#: Sampler settings for the handle crop: the bar is 2.2 cm across (about the pour can's), so the
-#: same fine normals and voxels, and two supporting points between the fingers suffice.
-HANDLE_GRASP_CONFIG = GraspConfig(normal_radius_m=0.006, voxel_m=0.0015, min_support=2)
 #: The head may sink this far into the pan bottom (contact penetration) and still count as on it.
 BOTTOM_TOLERANCE_M = 0.005
 
@@ -241,7 +235,7 @@ class PlaceSpatulaTask:
             self.rest_spec(),
         ])
         camera = femto_bolt(CAMERA, look_at(eye=CAMERA_EYE, target=CAMERA_TARGET))
-        return task_scene(base, camera, PARKED_Q if parked else None)
+        return task_scene(base, camera, XARM7_PARKED_Q if parked else None)
 
     def demonstration_poses(self) -> np.ndarray:
         """T_world_spatula at every video frame, (N, 4, 4)."""

@@ -29,11 +29,10 @@ from scipy.spatial.transform import Rotation
 
 from rigvid.drivers.frames import look_at, make_T
 from rigvid.runtime.trajectory.path import quintic
-from rigvid.sim_backends.robots import aloha_scene, femto_bolt, xarm7_scene
+from rigvid.sim_backends.robots import aloha_scene, femto_bolt, XARM7_PARKED_Q, xarm7_scene
 from rigvid.sim_backends.scene import SceneSpec
-from rigvid.skills.grasp_sampler import GraspConfig
 from rigvid.skills.objects import PottedPlant, WateringCan, object_spec, potted_plant, watering_can
-from rigvid.skills.task import GraspHint, task_scene
+from rigvid.skills.task import HANDLE_GRASP_CONFIG, GraspHint, task_scene
 
 COMMAND = "pour water on the plant"
 SCENE_NAME = "pour"
@@ -44,12 +43,6 @@ PLANT_XY = (0.45, 0.12)
 #: Side camera: eye and look-at target (world, m).
 CAMERA_EYE = (0.45, -0.72, 0.42)
 CAMERA_TARGET = (0.45, 0.02, 0.15)
-#: The xArm7 turned away (joint 1 at pi) while the demonstration is filmed: not in the can's way.
-PARKED_Q = np.array([np.pi, -0.3, 0.0, 0.8, 0.0, 1.1, 0.0])
-#: Sampler settings for the can's handle crop: the bar is ~2.4 cm across and ~170 pixels in view, so
-#: normals are estimated over 6 mm (the default 12 mm blends its sides into its top) on a
-#: 1.5 mm voxel grid, and two supporting points between the fingers suffice.
-HANDLE_GRASP_CONFIG = GraspConfig(normal_radius_m=0.006, voxel_m=0.0015, min_support=2)
 
 
 @dataclass(frozen=True)
@@ -96,7 +89,7 @@ class PourLayout:
 #: looks along the handle's bar from 0.56 m (0.66 m on the xArm: the handle ~20 % larger in view, which
 #: the sampler needs on the ViperX's 2.4 cm bar). Parked: waist turned back, behind its base.
 LAYOUTS = {
-    "sim-xarm7": PourLayout(PLANT_XY, Demonstration(), 90.0, CAMERA_EYE, CAMERA_TARGET, tuple(PARKED_Q), xarm7_scene),
+    "sim-xarm7": PourLayout(PLANT_XY, Demonstration(), 90.0, CAMERA_EYE, CAMERA_TARGET, tuple(XARM7_PARKED_Q), xarm7_scene),
     "sim-aloha": PourLayout(
         (0.32, 0.0), Demonstration(start_xy=(0.30, -0.20), start_yaw_deg=135.0, lift_m=0.10, tilt_phase=(0.3, 0.45)),
         135.0, (0.65, -0.55, 0.45), (0.30, -0.06, 0.20), (3.0, -1.2, 1.2, 0.0, 0.5, 0.0), aloha_scene),

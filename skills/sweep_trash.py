@@ -35,11 +35,10 @@ from scipy.spatial.transform import Rotation
 
 from rigvid.drivers.frames import look_at, make_T
 from rigvid.runtime.trajectory.path import quintic
-from rigvid.sim_backends.robots import femto_bolt, xarm7_scene
+from rigvid.sim_backends.robots import femto_bolt, XARM7_PARKED_Q, xarm7_scene
 from rigvid.sim_backends.scene import SceneSpec
-from rigvid.skills.grasp_sampler import GraspConfig
 from rigvid.skills.objects import Part, PartModel, object_spec
-from rigvid.skills.task import GraspHint, task_scene
+from rigvid.skills.task import HANDLE_GRASP_CONFIG, GraspHint, task_scene
 
 COMMAND = "sweep the trash into the dustpan"
 SCENE_NAME = "sweep_trash"
@@ -52,11 +51,6 @@ DUSTPAN_XY = (0.555, 0.0)
 #: Side camera: eye and look-at target (world, m).
 CAMERA_EYE = (0.46, -0.34, 0.30)
 CAMERA_TARGET = (0.46, 0.08, 0.0)
-#: The xArm7 turned away (joint 1 at pi) while the demonstration is filmed: not in the brush's way.
-PARKED_Q = np.array([np.pi, -0.3, 0.0, 0.8, 0.0, 1.1, 0.0])
-#: Sampler settings for the handle crop, as for the can's bail handle (a round bar of about the
-#: same diameter seen along its axis): normals over 6 mm, a 1.5 mm voxel grid, two supporting points.
-HANDLE_GRASP_CONFIG = GraspConfig(normal_radius_m=0.006, voxel_m=0.0015, min_support=2)
 #: The dustpan's base plate is its first geom: the check looks for contacts with f"{DUSTPAN}/g0".
 BASE_GEOM_INDEX = 0
 
@@ -255,7 +249,7 @@ class SweepTrashTask:
             object_spec(self.dustpan.model, self.T_world_dustpan, free=False),
         ])
         camera = femto_bolt(CAMERA, look_at(eye=CAMERA_EYE, target=CAMERA_TARGET))
-        return task_scene(base, camera, PARKED_Q if parked else None)
+        return task_scene(base, camera, XARM7_PARKED_Q if parked else None)
 
     def demonstration_poses(self) -> tuple[np.ndarray, np.ndarray]:
         """(T_world_brush, T_world_trash) at every video frame, each (N, 4, 4)."""
@@ -373,15 +367,8 @@ def trash_on_base(world, task: SweepTrashTask) -> SweepCheck:
 
     The contacts are MuJoCo's of the world's last step (geoms named f"{object}/g{i}").
     """
-    model = world.model
-    trash_geoms = {model.geom(f"{TRASH}/g{i}").id for i in range(len(task.trash.model.parts))}
-    pan_geoms = {model.geom(f"{DUSTPAN}/g{i}").id: i for i in range(len(task.dustpan.model.parts))}
-    touched: set[int] = set()
-    with world.lock:
-        for c in world.data.contact[: world.data.ncon]:
-            for mine, other in ((c.geom1, c.geom2), (c.geom2, c.geom1)):
-                if mine in trash_geoms and other in pan_geoms:
-                    touched.add(pan_geoms[other])
+    pan_geoms = {world.model.geom(f"{DUSTPAN}/g{i}").id: i for i in range(len(task.dustpan.model.parts))}
+    touched = {pan_geoms[g] for _, g in world.contacts_between(TRASH, DUSTPAN)}
     T_world_trash = world.object_pose(TRASH)
     T_world_pan = world.object_pose(DUSTPAN)
     p_pan = (T_world_trash[:3, 3] - T_world_pan[:3, 3]) @ T_world_pan[:3, :3]

@@ -32,6 +32,10 @@ from rigvid.skills.grasp_sampler import GraspConfig
 
 #: Simulated seconds between the end of the plan and the success check.
 SETTLE_S = 0.5
+#: Sampler settings for a round handle about 2.4 cm across, ~170 pixels in view (the can's bail, the spatula's
+#: and the brush's handles): normals over 6 mm (the default 12 mm blends a bar's sides into its top) on a
+#: 1.5 mm voxel grid, and two supporting points between the fingers suffice.
+HANDLE_GRASP_CONFIG = GraspConfig(normal_radius_m=0.006, voxel_m=0.0015, min_support=2)
 
 
 @dataclass(frozen=True)

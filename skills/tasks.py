@@ -31,6 +31,13 @@ class TaskEntry:
     def default_robot(self) -> str:
         return self.robots[0]
 
+    def robot_or_default(self, robot: str | None) -> str:
+        """``robot`` (or the default one) if the task runs on it; ValidationError naming the choices otherwise."""
+        robot = robot or self.default_robot
+        if robot not in self.targets:
+            raise ValidationError(f"task {self.name!r} runs on {', '.join(self.robots)}, not on {robot!r}")
+        return robot
+
 
 TASKS: dict[str, TaskEntry] = {e.name: e for e in (
     TaskEntry("pour", "pour water on the plant: the can's spout above the plant at the end",
@@ -57,8 +64,6 @@ def task_entry(name: str) -> TaskEntry:
 def make_task(name: str, seed: int = 0, robot: str | None = None):
     """The task ``name`` for ``seed`` on ``robot`` (default: the task's first robot)."""
     entry = task_entry(name)
-    robot = robot or entry.default_robot
-    if robot not in entry.targets:
-        raise ValidationError(f"task {name!r} runs on {', '.join(entry.robots)}, not on {robot!r}")
+    robot = entry.robot_or_default(robot)
     module, function = entry.factory.split(":")
     return getattr(importlib.import_module(module), function)(seed=seed, robot=robot)
