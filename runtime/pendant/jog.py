@@ -136,20 +136,24 @@ class Jogger:
             self._thread.join(1.0)
 
     def _run(self) -> None:
-        next_t = time.monotonic()
+        next_t = last = time.monotonic()
         while self._running:
             next_t += self.period
-            self._tick(time.monotonic())
+            now = time.monotonic()
+            # A step covers the time since the last one, never more than a period: a late wake-up
+            # followed by a catch-up must not push the target faster than the teach speed.
+            self._tick(now, min(now - last, self.period))
+            last = now
             time.sleep(max(0.0, next_t - time.monotonic()))
 
-    def _tick(self, now: float) -> None:
+    def _tick(self, now: float, dt: float) -> None:
         with self._lock:
             lease = self._lease
             if lease is None:
                 return
             live = now < lease.expires and lease.remaining > 0.0
             if live:
-                self._advance(lease)
+                self._advance(lease, dt)
             q_target = self._q_target.copy()
         st = self.ex.status
         if st.state.value not in ("idle", "moving", "holding") or st.activity not in (None, "stream"):
@@ -167,12 +171,12 @@ class Jogger:
         with self._lock:
             self._lease, self._q_target = None, None
 
-    def _advance(self, lease: _Lease) -> None:
+    def _advance(self, lease: _Lease, dt: float) -> None:
         req = lease.request
         if req.axis in self.joint_axes:
-            dq = self._joint_step(req)
+            dq = self._joint_step(req, dt)
         else:
-            dq = self._cartesian_step(req, lease)
+            dq = self._cartesian_step(req, dt)
         if np.isfinite(lease.remaining):
             moved = self._moved(req, dq)
             if moved >= lease.remaining and moved > 0.0:
@@ -186,11 +190,11 @@ class Jogger:
             lease.remaining = 0.0  # at a limit: the step cannot go further
         self._q_target = q
 
-    def _joint_step(self, req: JogRequest) -> np.ndarray:
+    def _joint_step(self, req: JogRequest, dt: float) -> np.ndarray:
         i = self.joint_axes.index(req.axis)
         speed = min(JOINT_JOG_SPEED, float(self.limits.v_max[i])) * self.override
         dq = np.zeros(self.limits.dof)
-        dq[i] = req.direction * speed * self.period
+        dq[i] = req.direction * speed * dt
         # Cap the tool's linear speed: v_tcp = J_lin[:, i] * qdot_i (world-aligned Jacobian at the TCP).
         J = pin.computeFrameJacobian(self.model, self.data, self._q_target, self.tcp_id, pin.LOCAL_WORLD_ALIGNED)
         v_tcp = float(np.linalg.norm(J[:3, i])) * speed
@@ -199,10 +203,10 @@ class Jogger:
             dq *= cap / v_tcp
         return dq
 
-    def _cartesian_step(self, req: JogRequest, lease: _Lease) -> np.ndarray:
+    def _cartesian_step(self, req: JogRequest, dt: float) -> np.ndarray:
         k = CARTESIAN_AXES.index(req.axis)
         twist = np.zeros(6)
-        twist[k] = req.direction * (self.teach_speed if k < 3 else ANGULAR_JOG_SPEED) * self.override * self.period
+        twist[k] = req.direction * (self.teach_speed if k < 3 else ANGULAR_JOG_SPEED) * self.override * dt
         pin.framesForwardKinematics(self.model, self.data, self._q_target)
         T_base_tcp = self.data.oMf[self.tcp_id]
         if req.frame == "tool":
