@@ -467,7 +467,7 @@ class ExecutionLog:
 
     def _run(self) -> None:
         """Drain every flush period until closed, then once more."""
-        from rigvid.runtime.realtime import keep_off_control_cpu
+        from rigvid.drivers.realtime import keep_off_control_cpu
 
         try:
             keep_off_control_cpu()  # pid 0: this thread only

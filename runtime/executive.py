@@ -151,6 +151,37 @@ class TrackingError:
         }
 
 
+_gc_pauses = 0
+_gc_lock = threading.Lock()
+
+
+def _pause_gc() -> None:
+    """No automatic garbage collection while a real-time loop runs in this process.
+
+    A collection holds the interpreter lock from start to end; measured during closed-loop
+    runs here, young-generation passes took up to 40 ms when the collecting thread was
+    preempted mid-pass, and the control thread waited out every one (watchdog stops). Reference
+    counting still frees everything acyclic; cycles wait for :func:`_resume_gc`. What exists
+    now (models, libraries) lives as long as the loop: frozen, no pass ever scans it again.
+    """
+    global _gc_pauses
+    with _gc_lock:
+        if _gc_pauses == 0:
+            gc.collect()
+            gc.freeze()
+            gc.disable()
+        _gc_pauses += 1
+
+
+def _resume_gc() -> None:
+    global _gc_pauses
+    with _gc_lock:
+        _gc_pauses -= 1
+        if _gc_pauses == 0:
+            gc.unfreeze()
+            gc.enable()
+
+
 class Executive:
     def __init__(
         self,
@@ -281,10 +312,7 @@ class Executive:
         if self._thread is not None:
             raise RigvidError("executive already running")
         self._running = True
-        # Everything allocated so far (models, libraries) lives as long as the loop: keep the garbage
-        # collector's full passes from scanning it, which would stall a tick for milliseconds.
-        gc.collect()
-        gc.freeze()
+        _pause_gc()
         # A thread that wakes up waits for the interpreter lock until the running thread yields it, by
         # default every 5 ms: longer than a 4 ms period. Ask busy threads (a live tracker) to yield sooner.
         self._switch_interval = sys.getswitchinterval()
@@ -297,11 +325,11 @@ class Executive:
         if self._thread is not None:
             self._thread.join(timeout)
             self._thread = None
-            gc.unfreeze()
+            _resume_gc()
             sys.setswitchinterval(self._switch_interval)
 
     def _thread_main(self) -> None:
-        from rigvid.runtime.realtime import control_cpu, make_current_thread_realtime
+        from rigvid.drivers.realtime import control_cpu, make_current_thread_realtime
 
         cpu = self.config.cpu if self.config.cpu is not None else control_cpu()
         for note in make_current_thread_realtime(self.config.realtime_priority, cpu):

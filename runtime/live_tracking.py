@@ -34,6 +34,7 @@ from scipy import ndimage
 
 from rigvid.drivers.errors import RigvidError
 from rigvid.drivers.frames import invert
+from rigvid.drivers.realtime import starting_off_control_cpu
 from rigvid.runtime.pose_filter import PoseFilter, PoseFilterConfig
 
 
@@ -237,7 +238,8 @@ class TrackerProcess:
         self._conn, child = ctx.Pipe()
         self._proc = ctx.Process(target=_tracker_main, name="rigvid-tracker", daemon=True,
                                  args=(spec, child, self._rgb_shm.name, self._depth_shm.name, (SLOTS, h, w)))
-        self._proc.start()
+        with starting_off_control_cpu():  # the child's imports and unpickling too, not just its work
+            self._proc.start()
         self._send_lock = threading.Lock()
         self._free = list(range(SLOTS))
         self._out: queue.Queue = queue.Queue(maxsize=8)

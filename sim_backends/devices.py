@@ -1,14 +1,13 @@
 """The HAL protocols (drivers/hal.py) implemented on a :class:`SimWorld`."""
 from __future__ import annotations
 
-import concurrent.futures
-import weakref
+import threading
 
-import mujoco
 import numpy as np
 
 from rigvid.drivers.errors import RigvidError
 from rigvid.drivers.hal import ArmState, CameraIntrinsics, Clock, GripperState, JointLimits, RGBDFrame
+from rigvid.sim_backends.rendering import ProcessRenderer, ThreadRenderer
 from rigvid.sim_backends.world import SimWorld
 
 
@@ -116,20 +115,19 @@ SYNC_LAG_S = 0.05
 class SimCamera:
     """Offscreen RGB-D rendering of a scene camera. Depth is z-depth in metres (0 where nothing is seen).
 
-    Rendering uses its own MjData, filled from a snapshot of the world, so a slow
-    render never holds the physics lock. An OpenGL context belongs to one thread, so the
-    camera renders on a thread of its own and any thread may call :meth:`read` (the
-    closed loop's capture thread does, after the main thread's first frame); the renderer
-    is released on that thread too, on :meth:`close` or when the camera is collected.
+    Rendering works on a copy of the world's kinematic state, so a slow render never holds
+    the physics lock, and any thread may call :meth:`read`. With ``own_process`` the camera
+    renders in a child process (see sim_backends/rendering.py), as a real camera images on
+    its own hardware: real-time sim robots do this, so the control loop keeps its rate.
     """
 
-    def __init__(self, world: SimWorld, name: str, clock: Clock):
+    def __init__(self, world: SimWorld, name: str, clock: Clock, own_process: bool = False):
         self.world, self.name, self.clock = world, name, clock
         self.spec = world.index.cameras[name]
-        self._data = mujoco.MjData(world.model)
-        self._slot = _RendererSlot()
-        self._render_thread = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix=f"rigvid-camera-{name}")
-        self._finalizer = weakref.finalize(self, _release_renderer, self._render_thread, self._slot)
+        renderer = ProcessRenderer if own_process else ThreadRenderer
+        self._renderer = renderer(world.model, name, self.spec.height, self.spec.width)
+        self._lock = threading.Lock()
+        self._closed = False
 
     @property
     def intrinsics(self) -> CameraIntrinsics:
@@ -141,56 +139,19 @@ class SimCamera:
 
     def read(self, color: bool = True) -> RGBDFrame:
         """RGB and depth; with ``color=False`` depth only (one render instead of two; rgb all zeros)."""
-        if not self._finalizer.alive:
-            raise RigvidError(f"camera {self.name!r} is closed")
-        return self._render_thread.submit(self._read, color).result()
-
-    def close(self) -> None:
-        self._finalizer()
-
-    def _read(self, color: bool) -> RGBDFrame:
-        # Physics is kept current by the arm's loop; stepping it from this (lower-priority) thread would
-        # hold the world's lock where a preempted render thread could keep the loop waiting for it.
-        self.world.sync(max_lag_s=SYNC_LAG_S)
-        t = self.clock.now()
-        self.world.snapshot(self._data)
-        renderer = self._slot.get(self.world.model, self.spec.height, self.spec.width)
-        if color:
-            renderer.disable_depth_rendering()
-            renderer.update_scene(self._data, camera=self.name)
-            rgb = renderer.render().copy()
-        else:
-            rgb = np.zeros((self.spec.height, self.spec.width, 3), np.uint8)
-        renderer.enable_depth_rendering()
-        renderer.update_scene(self._data, camera=self.name)
-        depth = renderer.render().astype(np.float32)
-        renderer.disable_depth_rendering()
+        with self._lock:
+            if self._closed:
+                raise RigvidError(f"camera {self.name!r} is closed")
+            # Physics is kept current by the arm's loop; stepping it from here (a lower-priority thread)
+            # would hold the world's lock where a preempted reader could keep the loop waiting for it.
+            self.world.sync(max_lag_s=SYNC_LAG_S)
+            t = self.clock.now()
+            rgb, depth = self._renderer.render(self.world.kinematic_state(), color)
         far = self.world.model.vis.map.zfar * self.world.model.stat.extent
         depth[depth >= 0.999 * far] = 0.0  # background: no reading, as on a real sensor
         return RGBDFrame(rgb=rgb, depth=depth, t=t)
 
-
-class _RendererSlot:
-    """The camera's renderer, created and closed on the render thread only."""
-
-    def __init__(self):
-        self.renderer: mujoco.Renderer | None = None
-
-    def get(self, model, height: int, width: int) -> mujoco.Renderer:
-        if self.renderer is None:
-            self.renderer = mujoco.Renderer(model, height=height, width=width)
-        return self.renderer
-
     def close(self) -> None:
-        if self.renderer is not None:
-            self.renderer.close()
-            self.renderer = None
-
-
-def _release_renderer(pool: concurrent.futures.ThreadPoolExecutor, slot: _RendererSlot) -> None:
-    """Close the renderer on its own thread, then let the thread go (at interpreter exit: nothing to do)."""
-    try:
-        pool.submit(slot.close).result(timeout=5.0)
-    except (RuntimeError, concurrent.futures.TimeoutError):
-        pass
-    pool.shutdown(wait=False)
+        with self._lock:
+            self._closed = True
+            self._renderer.close()

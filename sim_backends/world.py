@@ -22,6 +22,7 @@ import mujoco
 import numpy as np
 
 from rigvid.drivers.frames import make_T
+from rigvid.sim_backends.rendering import KinematicState
 from rigvid.sim_backends.scene import SceneSpec, build_model
 
 #: In real-time mode, never integrate more than this much lag at once (s); beyond it, time jumps.
@@ -192,15 +193,14 @@ class SimWorld:
             self.data.qvel[dof : dof + 6] = 0.0
             mujoco.mj_forward(self.model, self.data)
 
-    def snapshot(self, data: mujoco.MjData) -> None:
-        """Copy the kinematic state into another MjData (for rendering off the control thread)."""
+    def kinematic_state(self) -> KinematicState:
+        """A copy of what rendering needs (joint positions, mocap bodies), for rendering off the control thread."""
         with self.lock:
-            data.qpos[:] = self.data.qpos
-            data.mocap_pos[:] = self.data.mocap_pos
-            data.mocap_quat[:] = self.data.mocap_quat
-            data.time = self.data.time
-        mujoco.mj_kinematics(self.model, data)
-        mujoco.mj_camlight(self.model, data)  # camera poses are not part of mj_kinematics
+            return KinematicState(self.data.qpos.copy(), self.data.mocap_pos.copy(), self.data.mocap_quat.copy())
+
+    def snapshot(self, data: mujoco.MjData) -> None:
+        """Copy the kinematic state into another MjData and compute its poses."""
+        self.kinematic_state().apply(self.model, data)
 
 
 class LockstepClock:

@@ -76,7 +76,7 @@ def sim_xarm7_hil(realtime: bool = True, faults: str = "", host: str | None = No
         name="sim-xarm7-hil",
         arms={"arm": arm},
         grippers={"arm": XArmGripper(arm, config)},
-        cameras={c.name: SimCamera(world, c.name, clock) for c in world.scene.cameras},
+        cameras={c.name: SimCamera(world, c.name, clock, own_process=True) for c in world.scene.cameras},
         clock=clock,
         descriptions={"arm": description},
         T_world_base={"arm": np.eye(4)},

@@ -270,3 +270,21 @@ def test_closed_loop_path_holds_while_the_tracker_is_stale_and_resumes():
         if ex.state == State.IDLE:
             break
     assert ex.state == State.IDLE and "path done" in ex.status.message
+
+
+def test_garbage_collection_pauses_while_a_real_time_loop_runs_and_resumes_after_the_last():
+    import gc
+
+    assert gc.isenabled()
+    first, _ = _executive(realtime=True)
+    second, _ = _executive(realtime=True)
+    first.start()
+    second.start()
+    try:
+        assert not gc.isenabled() and gc.get_freeze_count() > 0  # a pass would hold the interpreter lock
+        first.shutdown()
+        assert not gc.isenabled()  # the other loop still runs
+    finally:
+        first.shutdown()
+        second.shutdown()
+    assert gc.isenabled() and gc.get_freeze_count() == 0

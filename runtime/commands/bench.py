@@ -51,7 +51,7 @@ def bench_ik(args) -> int:
 
 def _busy_python(stop, off_control_cpu: bool = False) -> None:
     if off_control_cpu:  # as the runtime's tracker process does
-        from rigvid.runtime.realtime import keep_off_control_cpu
+        from rigvid.drivers.realtime import keep_off_control_cpu
 
         keep_off_control_cpu()
     x = 0

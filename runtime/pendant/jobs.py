@@ -172,7 +172,7 @@ class Job:
         return run_dir / "plan.json"
 
     def _child_run(self, argv: list[str], what: str) -> None:
-        from rigvid.runtime.realtime import keep_off_control_cpu
+        from rigvid.drivers.realtime import keep_off_control_cpu
 
         self.work_dir.mkdir(parents=True, exist_ok=True)
         self._child = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,

@@ -1,11 +1,16 @@
 """Real-time scheduling for the control thread, used when the OS allows it and never required.
 
 CPU layout: with several CPUs, the control loop takes the last one and CPU-heavy
-workers of the runtime (the live pose tracker runs as a separate process) are
-kept off it with :func:`keep_off_control_cpu`.
+workers of the runtime (the live pose tracker, a simulated camera's renderer: separate
+processes) are kept off it with :func:`keep_off_control_cpu`, from birth with
+:func:`starting_off_control_cpu`. On a machine whose every core is busy, the control
+loop's core stalls too (measured on a 2-vCPU VM: a bare SCHED_FIFO loop misses 0.1-0.5 %
+of its 4 ms wake-ups when two busy processes float over both cores, none when they share
+the other one).
 """
 from __future__ import annotations
 
+import contextlib
 import os
 import sys
 
@@ -51,3 +56,18 @@ def keep_off_control_cpu(pid: int = 0) -> None:
     others = set(os.sched_getaffinity(pid)) - {cpu}
     if others:
         os.sched_setaffinity(pid, others)
+
+
+@contextlib.contextmanager
+def starting_off_control_cpu():
+    """Within: the calling thread, and every process it starts (they inherit its CPU mask), keeps
+    off the control CPU, so a worker's start-up (imports, unpickling) never runs beside the loop."""
+    if not hasattr(os, "sched_getaffinity"):
+        yield
+        return
+    saved = os.sched_getaffinity(0)
+    keep_off_control_cpu()
+    try:
+        yield
+    finally:
+        os.sched_setaffinity(0, saved)
