@@ -78,6 +78,9 @@ class ExecutiveConfig:
     ik: IKConfig = field(default_factory=IKConfig)
     #: Manual (teach) mode: the supervisor limits TCP speed to the safety config's manual speed.
     manual: bool = False
+    #: No automatic garbage collection while the loop thread runs (see _pause_gc): for a run of a
+    #: plan. A server that runs for hours keeps it, so cyclic garbage cannot pile up.
+    pause_gc: bool = True
     #: Time for the path speed to ramp between 0 and full (s): pauses, resumes and stops along the path.
     path_ramp_s: float = 0.25
     #: A path must start within this distance of the current tool pose (m, rad).
@@ -312,7 +315,12 @@ class Executive:
         if self._thread is not None:
             raise RigvidError("executive already running")
         self._running = True
-        _pause_gc()
+        self._gc_paused = self.config.pause_gc
+        if self._gc_paused:
+            _pause_gc()
+        else:  # what exists now lives as long as the loop: no full pass scans it again
+            gc.collect()
+            gc.freeze()
         # A thread that wakes up waits for the interpreter lock until the running thread yields it, by
         # default every 5 ms: longer than a 4 ms period. Ask busy threads (a live tracker) to yield sooner.
         self._switch_interval = sys.getswitchinterval()
@@ -325,7 +333,10 @@ class Executive:
         if self._thread is not None:
             self._thread.join(timeout)
             self._thread = None
-            _resume_gc()
+            if self._gc_paused:
+                _resume_gc()
+            else:
+                gc.unfreeze()
             sys.setswitchinterval(self._switch_interval)
 
     def _thread_main(self) -> None:

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import concurrent.futures
 import contextlib
+import faulthandler
 import os
 import socket
 import subprocess
@@ -182,9 +183,16 @@ class _Child:
                 raise RigvidError(f"the render process did not {what} within {timeout_s:.0f} s")
             reply = self._conn.recv()
         except (EOFError, OSError) as exc:
-            raise RigvidError(f"the render process is gone (exit code {self._proc.poll()})") from exc
+            raise RigvidError(f"the render process is gone ({self._exit_status()})") from exc
         if reply[0] != "ok":
             raise RigvidError(f"the render process failed: {reply[1]}")
+
+    def _exit_status(self) -> str:
+        try:
+            code = self._proc.wait(1.0)
+        except subprocess.TimeoutExpired:
+            return "still running"
+        return f"killed by signal {-code}" if code < 0 else f"exit code {code}"
 
     def stop(self) -> None:
         with contextlib.suppress(OSError):
@@ -206,6 +214,7 @@ def _model_bytes(model: mujoco.MjModel) -> np.ndarray:
 
 def _render_main(conn: Connection) -> None:
     """The render process (started off the control CPU): one llvmpipe thread, at low priority."""
+    faulthandler.enable()  # a crash in the GL driver leaves a traceback on stderr
     os.environ.setdefault("LP_NUM_THREADS", "1")  # read by Mesa when the GL context is created, below
     with contextlib.suppress(OSError):
         os.nice(RENDER_NICENESS)

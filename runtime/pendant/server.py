@@ -394,7 +394,7 @@ def serve(robot_name: str, arm: str | None = None, socket_path: Path | None = No
             Client(path, timeout_s=1.0).close()
             raise RigvidError(f"a rigvid server already runs for {robot_name} on {path}")
     defaults = ExecutiveConfig()
-    config = ExecutiveConfig(manual=True, max_consecutive_misses=miss_limit or defaults.max_consecutive_misses)
+    config = ExecutiveConfig(manual=True, max_consecutive_misses=miss_limit or defaults.max_consecutive_misses, pause_gc=False)
     with executive_session(robot_name, realtime=True, arm=arm, config=config, **robot_options) as (robot, ex):
         key = arm or next(iter(robot.arms))
         server = PendantServer(robot_name, robot, key, ex, path)
