@@ -7,9 +7,10 @@ which the closed-loop runner uses alike:
 
 * :class:`TrackerProcess` (real time): the tracker lives in a child process, so it never
   competes with the control loop for the interpreter lock (ICP holds it for milliseconds
-  at a time); a capture thread here reads the camera at its frame rate (MuJoCo renders
-  without the lock), hands the frames over in shared memory and collects the
-  observations on a non-blocking channel. The loop never waits for any of it.
+  at a time); a capture thread here reads the camera at its frame rate (a real-time sim
+  camera renders in a process of its own, see sim_backends/rendering.py), hands the frames
+  over in shared memory and collects the observations on a non-blocking channel. The loop
+  never waits for any of it. Both child processes start off the control CPU.
 * :class:`LockstepFrames` (simulation time): advances the executive one camera period,
   then captures and tracks in this process: deterministic, and as fast as the CPU allows.
 

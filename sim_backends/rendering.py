@@ -155,6 +155,8 @@ class _Child:
     def __init__(self, model: mujoco.MjModel, camera: str, shape: tuple[int, int]):
         self.shape = shape
         ours, theirs = socket.socketpair()
+        for end in (ours, theirs):  # not the default timeout a library may have set (the xArm SDK sets 1 s)
+            end.setblocking(True)
         with theirs, starting_off_control_cpu():
             self._proc = subprocess.Popen([sys.executable, "-m", __spec__.name, str(theirs.fileno())], pass_fds=[theirs.fileno()])
         self._conn = Connection(ours.detach())
@@ -167,11 +169,12 @@ class _Child:
             raise RigvidError(f"camera {camera!r}: {exc}") from exc
 
     def render(self, state: KinematicState, color: bool) -> tuple[np.ndarray, np.ndarray]:
-        rgb, depth = np.empty((*self.shape, 3), np.uint8), np.empty(self.shape, np.float32)
+        rgb = (np.empty if color else np.zeros)((*self.shape, 3), np.uint8)
+        depth = np.empty(self.shape, np.float32)
         try:
             self._conn.send((state, color))
             self._reply(RENDER_TIMEOUT_S, "render")
-            for image in (rgb, depth):
+            for image in (rgb, depth) if color else (depth,):
                 self._conn.recv_bytes_into(memoryview(image).cast("B"))
         except (EOFError, OSError) as exc:
             raise RigvidError(f"the render process is gone ({exc})") from exc
@@ -243,7 +246,7 @@ def _render_main(conn: Connection) -> None:
                 conn.send(("error", f"{type(exc).__name__}: {exc}"))
                 continue
             conn.send(("ok",))
-            for image in (rgb, depth):
+            for image in (rgb, depth) if color else (depth,):
                 conn.send_bytes(memoryview(image).cast("B"))  # flat: send_bytes counts a view's first axis only
     finally:
         renderer.close()

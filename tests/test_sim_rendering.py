@@ -2,9 +2,11 @@
 from __future__ import annotations
 
 import os
+import socket
 import subprocess
 import sys
 import textwrap
+import time
 
 import numpy as np
 import pytest
@@ -115,3 +117,15 @@ def test_a_script_without_a_main_guard_can_use_a_real_time_camera(tmp_path):
     out = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
     assert out.stdout.count("seen") == 1 and int(out.stdout.split()[-1]) > 100
+
+
+def test_a_default_socket_timeout_set_by_a_library_does_not_break_the_render_process(robots):
+    # The xArm SDK calls socket.setdefaulttimeout(1): sockets made after it are non-blocking underneath,
+    # and a child given such a socket fails its first wait for a request.
+    socket.setdefaulttimeout(1.0)
+    try:
+        frame = robots[1].cameras["test"].read()
+        time.sleep(1.2)  # longer than the timeout, between two frames
+        assert np.array_equal(robots[1].cameras["test"].read().depth, frame.depth)
+    finally:
+        socket.setdefaulttimeout(None)

@@ -146,7 +146,7 @@ def test_executive_streams_a_smooth_trajectory_the_sim_arm_follows(robot, ex):
     ],
 )
 def test_injected_faults_stop_the_executive_with_a_plain_message(robot, ex, fault, message):
-    assert wait_for(lambda: ex.commands_sent > 20)
+    assert wait_for(lambda: ex.commands_sent > 20, 10.0)  # 80 ms of streaming; a loaded machine may take seconds to start
     robot.emulator.inject(fault)
     assert wait_for(lambda: ex.status.state == State.FAULT, 2.0), ex.status.message
     assert message in ex.status.message

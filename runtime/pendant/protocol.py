@@ -50,6 +50,7 @@ class Client:
     def __init__(self, path: Path, timeout_s: float = 5.0):
         self.path, self.timeout_s = Path(path), timeout_s
         self._sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+        self._sock.settimeout(None)  # not the default timeout the xArm SDK sets (1 s): an idle server is fine
         try:
             self._sock.connect(str(self.path))
         except OSError as exc:

@@ -374,6 +374,7 @@ def bind(path: Path) -> socket.socket:
         else:
             raise RigvidError(f"a rigvid server already runs on {path}; use it, or stop it with `rigvid serve --stop`")
     sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    sock.settimeout(None)  # not the default timeout the xArm SDK sets (1 s), after which accept() would give up
     sock.bind(str(path))
     os.chmod(path, 0o600)  # only this user may move the robot
     sock.listen(16)
