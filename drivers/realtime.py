@@ -11,6 +11,7 @@ the other one).
 from __future__ import annotations
 
 import contextlib
+import functools
 import os
 import sys
 
@@ -42,10 +43,14 @@ def make_current_thread_realtime(priority: int = 80, cpu: int | None = None) -> 
 
 def control_cpu() -> int | None:
     """The CPU reserved for control loops: the last one the process may use, if it may use several."""
-    if not hasattr(os, "sched_getaffinity"):
-        return None
-    cpus = sorted(os.sched_getaffinity(0))
+    cpus = _process_cpus()
     return cpus[-1] if len(cpus) > 1 else None
+
+
+@functools.lru_cache(maxsize=1)
+def _process_cpus() -> tuple[int, ...]:
+    """The CPUs the process was given, read once: later calls may come from a thread already pinned."""
+    return tuple(sorted(os.sched_getaffinity(0))) if hasattr(os, "sched_getaffinity") else ()
 
 
 def keep_off_control_cpu(pid: int = 0) -> None:
@@ -53,9 +58,7 @@ def keep_off_control_cpu(pid: int = 0) -> None:
     cpu = control_cpu()
     if cpu is None:
         return
-    others = set(os.sched_getaffinity(pid)) - {cpu}
-    if others:
-        os.sched_setaffinity(pid, others)
+    os.sched_setaffinity(pid, set(_process_cpus()) - {cpu})
 
 
 @contextlib.contextmanager
@@ -71,3 +74,38 @@ def starting_off_control_cpu():
         yield
     finally:
         os.sched_setaffinity(0, saved)
+
+
+@contextlib.contextmanager
+def process_on_control_cpu():
+    """Within: every thread of this process runs on the control CPU (threads started inside inherit it).
+
+    For a control process whose heavy work runs in worker processes on the other CPUs. Its
+    Python threads take turns on one interpreter lock anyway; on the control CPU the loop's
+    SCHED_FIFO thread preempts them, and none of them can be preempted by a worker while it
+    holds the lock the loop is waiting for. Measured with the live tracker on 2 vCPUs: deadline
+    misses 0.00-0.06 % over 5 runs, against 0.03-0.56 % (and a watchdog stop) without.
+    """
+    cpu = control_cpu()
+    if cpu is None:
+        yield
+        return
+    saved = {}
+    for tid in _threads():
+        with contextlib.suppress(OSError):  # a thread may end meanwhile
+            saved[tid] = os.sched_getaffinity(tid)
+            os.sched_setaffinity(tid, {cpu})
+    try:
+        yield
+    finally:
+        for tid, cpus in saved.items():
+            with contextlib.suppress(OSError):
+                os.sched_setaffinity(tid, cpus)
+
+
+def _threads() -> list[int]:
+    """This process's thread ids (Linux)."""
+    try:
+        return [int(t) for t in os.listdir("/proc/self/task")]
+    except OSError:
+        return [0]

@@ -6,6 +6,7 @@ import socket
 import subprocess
 import sys
 import textwrap
+import threading
 import time
 
 import numpy as np
@@ -13,7 +14,7 @@ import pytest
 
 from rigvid.drivers.errors import RigvidError
 from rigvid.drivers.frames import look_at
-from rigvid.drivers.realtime import control_cpu, starting_off_control_cpu
+from rigvid.drivers.realtime import control_cpu, process_on_control_cpu, starting_off_control_cpu
 from rigvid.sim_backends.rendering import ProcessRenderer, ThreadRenderer
 from rigvid.sim_backends.robots import robot_from_scene
 from rigvid.sim_backends.scene import CameraSpec, GeomSpec, ObjectSpec, SceneSpec
@@ -70,7 +71,7 @@ def test_real_time_robots_render_in_a_child_process(robots):
 
 
 @pytest.mark.skipif(control_cpu() is None, reason="one CPU: there is no control CPU to keep off")
-def test_the_render_process_runs_off_the_control_cpu_and_the_caller_keeps_its_cpus(robots):
+def test_worker_processes_start_off_the_control_cpu_and_the_control_process_can_keep_to_it(robots):
     before = os.sched_getaffinity(0)
     camera = robots[1].cameras["test"]
     camera.read()
@@ -79,6 +80,15 @@ def test_the_render_process_runs_off_the_control_cpu_and_the_caller_keeps_its_cp
     with starting_off_control_cpu():
         assert control_cpu() not in os.sched_getaffinity(0)
     assert os.sched_getaffinity(0) == before
+    started = threading.Event()
+    worker = threading.Thread(target=started.wait, daemon=True)  # a thread that exists before
+    worker.start()
+    with process_on_control_cpu():
+        assert os.sched_getaffinity(worker.native_id) == os.sched_getaffinity(0) == {control_cpu()}
+        with starting_off_control_cpu():  # a worker process started from inside still keeps off it
+            assert control_cpu() not in os.sched_getaffinity(0)
+    assert os.sched_getaffinity(0) == os.sched_getaffinity(worker.native_id) == before
+    started.set()
 
 
 def test_close_ends_the_render_process_and_later_reads_are_refused(robots):

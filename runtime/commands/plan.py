@@ -160,6 +160,8 @@ def run_command(args) -> int:
     check_plan(plan, descriptions[key], load_safety_config(descriptions[key], args.safety))
     options = robot_options(args)
     task, mesh = _scene_and_mesh(args)
+    if args.track:
+        _import_closed_loop()
     if task is not None:
         options["scene"] = task.scene()
     config = ExecutiveConfig()
@@ -225,8 +227,18 @@ def _scene_and_mesh(args):
     return task, mesh
 
 
+def _import_closed_loop() -> None:
+    """Import the closed loop before the control loop starts: an import holds the interpreter lock
+    throughout (about 1 s for these, which stalled a SCHED_FIFO thread by up to 126 ms here)."""
+    import importlib
+
+    for module in ("rigvid.runtime.closed_loop", "rigvid.runtime.live_tracking", "rigvid.skills.tracker"):
+        importlib.import_module(module)
+
+
 def _run_closed_loop(plan, robot, ex, key, camera_name, mesh, realtime, speed, on_start) -> dict:
     """Closed loop: in real time the tracker runs in a child process (see runtime/live_tracking.py)."""
+    from rigvid.drivers.realtime import process_on_control_cpu
     from rigvid.runtime.closed_loop import ClosedLoopRunner
     from rigvid.runtime.live_tracking import LockstepFrames, TrackerProcess, TrackerSpec
     from rigvid.skills.tracker import mesh_arrays
@@ -243,10 +255,15 @@ def _run_closed_loop(plan, robot, ex, key, camera_name, mesh, realtime, speed, o
             first[0] = False
             on_start(executive)
 
-    frames = TrackerProcess(ex, camera, spec) if realtime else LockstepFrames(ex, camera, spec.build())
-    with frames:
-        runner = ClosedLoopRunner(plan, ex, robot.grippers.get(key), frames, ex.supervisor.safety, realtime, on_step=on_step)
-        return runner.run(speed)
+    def run(frames) -> dict:
+        return ClosedLoopRunner(plan, ex, robot.grippers.get(key), frames, ex.supervisor.safety, realtime, on_step=on_step).run(speed)
+
+    if not realtime:
+        with LockstepFrames(ex, camera, spec.build()) as frames:
+            return run(frames)
+    # The tracker and a sim camera's renderer are processes off the control CPU; this one keeps to it.
+    with process_on_control_cpu(), TrackerProcess(ex, camera, spec) as frames:
+        return run(frames)
 
 
 def plot_command(args) -> int:
