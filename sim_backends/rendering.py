@@ -57,8 +57,6 @@ def _render(renderer: mujoco.Renderer, data: mujoco.MjData, camera: str, color: 
         renderer.disable_depth_rendering()
         renderer.update_scene(data, camera=camera)
         renderer.render(out=rgb_out)
-    else:
-        rgb_out[:] = 0
     renderer.enable_depth_rendering()
     renderer.update_scene(data, camera=camera)
     renderer.render(out=depth_out)
@@ -83,7 +81,7 @@ class ThreadRenderer:
     def _render(self, state: KinematicState, color: bool):
         data = self._slot.data
         state.apply(self.model, data)
-        rgb = np.empty((*self.shape, 3), np.uint8)
+        rgb = (np.empty if color else np.zeros)((*self.shape, 3), np.uint8)  # depth only: no colour
         depth = np.empty(self.shape, np.float32)
         _render(self._slot.renderer, data, self.camera, color, rgb, depth)
         return rgb, depth
@@ -224,7 +222,7 @@ def _render_main(conn: Connection) -> None:
     try:
         camera, (h, w) = conn.recv()
         model = mujoco.MjModel.from_binary_path("model.mjb", {"model.mjb": conn.recv_bytes()})
-        rgb, depth = np.zeros((h, w, 3), np.uint8), np.zeros((h, w), np.float32)
+        rgb, depth = np.empty((h, w, 3), np.uint8), np.empty((h, w), np.float32)
         data = mujoco.MjData(model)
         renderer = mujoco.Renderer(model, height=h, width=w)
     except EOFError:
