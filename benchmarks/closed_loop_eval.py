@@ -27,8 +27,14 @@ def _logged_recovery(events: list[dict]) -> bool:
     return any(k in ("backtrack", "realign") for k in rest) and "resume" in rest
 
 
+def _front_end_failure(seed: int, kind: str | None, exc: Exception) -> dict:
+    return {"seed": seed, "perturb": kind or "none", "success": False, "message": f"front end: {exc}",
+            "deviations": 0, "backtracks": 0, "realignments": 0, "latency_frames": None, "logged_recovery": False}
+
+
 def main() -> dict:
     from rigvid.skills.demo_execution import execute_demo
+    from rigvid.drivers.errors import RigvidError
     from rigvid.skills.pipeline import load_run, new_run, run_stages
     from rigvid.skills.pour import COMMAND
 
@@ -44,7 +50,13 @@ def main() -> dict:
     for seed in range(args.first, args.first + args.seeds):
         run_dir = root / f"seed{seed}"
         if not (run_dir / "plan.json").is_file():
-            run_stages(new_run(run_dir, COMMAND, "pour", seed))
+            try:
+                run_stages(new_run(run_dir, COMMAND, "pour", seed))
+            except RigvidError as exc:  # no plan, so every execution of this seed fails
+                for kind in kinds:
+                    rows.append(_front_end_failure(seed, kind, exc))
+                    print(json.dumps(rows[-1]), flush=True)
+                continue
         task = load_run(run_dir).task
         for kind in kinds:
             t0 = time.perf_counter()

@@ -22,12 +22,11 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import inspect
-import multiprocessing
 import queue
 import threading
 import time
 from dataclasses import dataclass
-from multiprocessing import shared_memory
+from multiprocessing import resource_tracker, shared_memory
 
 import numpy as np
 import pinocchio as pin
@@ -35,7 +34,7 @@ from scipy import ndimage
 
 from rigvid.drivers.errors import RigvidError
 from rigvid.drivers.frames import invert
-from rigvid.drivers.realtime import starting_off_control_cpu
+from rigvid.drivers.child_process import ChildProcess
 from rigvid.runtime.pose_filter import PoseFilter, PoseFilterConfig
 
 
@@ -235,12 +234,8 @@ class TrackerProcess:
         self._depth_shm = shared_memory.SharedMemory(create=True, size=SLOTS * h * w * 4)
         self._rgb = np.ndarray((SLOTS, h, w, 3), np.uint8, buffer=self._rgb_shm.buf)
         self._depth = np.ndarray((SLOTS, h, w), np.float32, buffer=self._depth_shm.buf)
-        ctx = multiprocessing.get_context("spawn")  # a clean interpreter: no copy of this one's threads or GL state
-        self._conn, child = ctx.Pipe()
-        self._proc = ctx.Process(target=_tracker_main, name="rigvid-tracker", daemon=True,
-                                 args=(spec, child, self._rgb_shm.name, self._depth_shm.name, (SLOTS, h, w)))
-        with starting_off_control_cpu():  # the child's imports and unpickling too, not just its work
-            self._proc.start()
+        self._proc = ChildProcess(__name__, "_tracker_main")  # a clean interpreter, off the control CPU
+        self._conn = self._proc.conn
         self._send_lock = threading.Lock()
         self._free = list(range(SLOTS))
         self._out: queue.Queue = queue.Queue(maxsize=8)
@@ -249,6 +244,7 @@ class TrackerProcess:
         self.error: str | None = None
         self._running = False
         self._thread: threading.Thread | None = None
+        self._send((spec, self._rgb_shm.name, self._depth_shm.name, (SLOTS, h, w)))
         reply = self._recv(start_timeout_s)
         if reply[0] != "ready":
             self.close()
@@ -296,12 +292,10 @@ class TrackerProcess:
         if self._thread is not None:
             self._thread.join(2.0)
             self._thread = None
-        if self._proc.is_alive():
+        if self._proc.alive():
             with contextlib.suppress(OSError, ValueError):
                 self._send(("stop",))
-            self._proc.join(5.0)
-            if self._proc.is_alive():
-                self._proc.kill()
+        self._proc.stop()
         for shm in (self._rgb_shm, self._depth_shm):
             with contextlib.suppress(FileNotFoundError):
                 shm.close()
@@ -332,8 +326,8 @@ class TrackerProcess:
                     next_t = time.monotonic()
                 elif self._conn.poll(delay):
                     continue  # a reply came early: take it, then wait out the rest of the period
-        except (EOFError, OSError) as exc:
-            self.error = f"the tracker process is gone ({exc})"
+        except (EOFError, OSError):
+            self.error = f"the tracker process is gone ({self._proc.exit_status()})"
 
     def _capture(self, slot: int):
         frame = self.camera.read(color=self._color)
@@ -356,13 +350,19 @@ class TrackerProcess:
             self.error = f"the tracker failed: {reply[1]}"
 
     def _send(self, msg) -> None:
-        with self._send_lock:
-            self._conn.send(msg)
+        try:
+            with self._send_lock:
+                self._conn.send(msg)
+        except OSError:  # the reader (a reply's wait, the runner's error check) says so in plain words
+            self.error = f"the tracker process is gone ({self._proc.exit_status()})"
 
     def _recv(self, timeout_s: float):
-        if not self._conn.poll(timeout_s):
-            return ("error", f"no reply within {timeout_s:.0f} s")
-        return self._conn.recv()
+        try:
+            if not self._conn.poll(timeout_s):
+                return ("error", f"no reply within {timeout_s:.0f} s")
+            return self._conn.recv()
+        except (EOFError, OSError):
+            return ("error", f"the tracker process is gone ({self._proc.exit_status()})")
 
 
 @dataclass
@@ -372,12 +372,18 @@ class _Frame:
     t: float
 
 
-def _tracker_main(spec: TrackerSpec, conn, rgb_name: str, depth_name: str, shape) -> None:
+def _tracker_main(conn) -> None:
     """The tracker process: build the LiveTracker, then answer frames until told to stop."""
+    try:
+        spec, rgb_name, depth_name, shape = conn.recv()
+    except (EOFError, OSError):
+        return
     try:
         live = spec.build()
         rgb_shm = shared_memory.SharedMemory(name=rgb_name)
         depth_shm = shared_memory.SharedMemory(name=depth_name)
+        for shm in (rgb_shm, depth_shm):  # the parent owns them: this process must not unlink them when it ends
+            resource_tracker.unregister(shm._name, "shared_memory")  # (before Python 3.13, attaching registers too)
         rgb = np.ndarray((*shape, 3), np.uint8, buffer=rgb_shm.buf)
         depth = np.ndarray(shape, np.float32, buffer=depth_shm.buf)
     except Exception as exc:  # noqa: BLE001 - reported to the parent, which refuses to run
@@ -388,7 +394,7 @@ def _tracker_main(spec: TrackerSpec, conn, rgb_name: str, depth_name: str, shape
     while True:
         try:
             msg = conn.recv()
-        except EOFError:
+        except (EOFError, OSError):
             return
         kind = msg[0]
         if kind == "stop":

@@ -96,7 +96,7 @@ def build_plan(
     _check_workspace(T_pre[None], safety, "pre-grasp pose")
     model = description.pinocchio_model
     ik_cfg = IKConfig()
-    q_start, dpos, drot = solve_pose(model, description.tcp_frame, limits, T_pre, description.home_q, ik_cfg, dt)
+    q_first, dpos, drot = solve_pose(model, description.tcp_frame, limits, T_pre, description.home_q, ik_cfg, dt)
     if dpos > options.reach_tolerance[0] or drot > options.reach_tolerance[1]:
         raise ValidationError(
             f"pre-grasp pose {np.round(T_pre[:3, 3], 3).tolist()} m is not reachable within the joint limits "
@@ -128,34 +128,20 @@ def build_plan(
             T_end = follow_T[-1]
             tail.append(_sampled("retreat", linear_path(T_end, T_end @ make_T(t=-options.retreat_m * approach), sample_dt, cart)))
 
-    # Dry run; slow the follow step down while joints saturate, as long as slowing down helps.
-    previous = None
-    while True:
-        follow = PathStep("follow", eased_times(follow_T, fps, k, ease_in=join > 0), follow_T, follow_obj)
-        all_steps = steps + [follow] + tail
-        result = _dry_run_steps(all_steps, description, limits, q_start, ik_cfg, dt, safety)
-        ratio = result["follow_speed_ratio"]
-        if ratio <= options.joint_speed_margin or k >= options.max_time_scale:
+    errors = []
+    for label, q_start in _start_configurations(description, limits, T_pre, q_first, ik_cfg, dt, options.reach_tolerance):
+        try:
+            k, all_steps, result, limited_by, timing_warnings = _fit_timing(
+                steps, follow_T, follow_obj, tail, fps, k, limited_by, join > 0, description, limits, q_start, ik_cfg, dt,
+                safety, options)
             break
-        if previous is not None and ratio > 0.98 * previous[2]["follow_speed_ratio"]:
-            # Slower does not help: a joint saturates near a singularity whatever the timing.
-            k, all_steps, result, limited_by = previous
-            warnings.append(
-                f"step 'follow': a joint reaches its velocity limit near a singular configuration "
-                f"(dry run still within {result['max_pos_err'] * 1e3:.2f} mm); consider another grasp"
-            )
-            break
-        previous = (k, all_steps, result, limited_by)
-        k = min(options.max_time_scale, k * ratio / (0.9 * options.joint_speed_margin))
-        limited_by = "joint velocity (IK dry run)"
-    if result["max_pos_err"] > options.reach_tolerance[0] or result["max_rot_err"] > options.reach_tolerance[1]:
-        raise ValidationError(
-            f"step {result['worst_step']!r} sample {result['worst_sample']} cannot be followed within the joint limits: "
-            f"the tool would be {result['max_pos_err'] * 1e3:.1f} mm / {np.degrees(result['max_rot_err']):.1f} deg off "
-            f"(limits {options.reach_tolerance[0] * 1e3:.0f} mm / {np.degrees(options.reach_tolerance[1]):.0f} deg)"
-        )
-    if result["follow_speed_ratio"] > 1.0 + 1e-6:
-        raise ValidationError(f"the rollout needs joints faster than their limits even {options.max_time_scale:g}x slower than the video")
+        except ValidationError as exc:
+            errors.append(f"{label}: {exc}" if errors else str(exc))
+    else:
+        raise ValidationError("; ".join(errors))
+    warnings += timing_warnings
+    if errors:
+        warnings.append(f"planned from {label} (from the first: {errors[0]})")
 
     plan = Plan(
         robot=description.name,
@@ -263,6 +249,66 @@ def _time_scale(T: np.ndarray, fps: float, dt: float, cart: CartesianLimits, opt
     if options.speed_factor < 1.0 and limited_by == "video timing":
         limited_by = "speed factor"
     return k, limited_by
+
+
+def _fit_timing(steps, follow_T, follow_obj, tail, fps, k, limited_by, ease_in, description, limits, q_start, ik_cfg, dt,
+                safety, options):
+    """Dry-run the steps from q_start; slow the follow step down while joints saturate, as long as slowing down helps.
+
+    Returns (time scale, steps, dry-run result, what limits the timing, warnings); ValidationError when the
+    steps cannot be followed within the joint limits from q_start.
+    """
+    warnings = []
+    previous = None
+    while True:
+        follow = PathStep("follow", eased_times(follow_T, fps, k, ease_in=ease_in), follow_T, follow_obj)
+        all_steps = steps + [follow] + tail
+        result = _dry_run_steps(all_steps, description, limits, q_start, ik_cfg, dt, safety)
+        ratio = result["follow_speed_ratio"]
+        if ratio <= options.joint_speed_margin or k >= options.max_time_scale:
+            break
+        if previous is not None and ratio > 0.98 * previous[2]["follow_speed_ratio"]:
+            # Slower does not help: a joint saturates near a singularity whatever the timing.
+            k, all_steps, result, limited_by = previous
+            warnings.append(
+                f"step 'follow': a joint reaches its velocity limit near a singular configuration "
+                f"(dry run still within {result['max_pos_err'] * 1e3:.2f} mm); consider another grasp"
+            )
+            break
+        previous = (k, all_steps, result, limited_by)
+        k = min(options.max_time_scale, k * ratio / (0.9 * options.joint_speed_margin))
+        limited_by = "joint velocity (IK dry run)"
+    if result["max_pos_err"] > options.reach_tolerance[0] or result["max_rot_err"] > options.reach_tolerance[1]:
+        raise ValidationError(
+            f"step {result['worst_step']!r} sample {result['worst_sample']} cannot be followed within the joint limits: "
+            f"the tool would be {result['max_pos_err'] * 1e3:.1f} mm / {np.degrees(result['max_rot_err']):.1f} deg off "
+            f"(limits {options.reach_tolerance[0] * 1e3:.0f} mm / {np.degrees(options.reach_tolerance[1]):.0f} deg)"
+        )
+    if result["follow_speed_ratio"] > 1.0 + 1e-6:
+        raise ValidationError(f"the rollout needs joints faster than their limits even {options.max_time_scale:g}x slower than the video")
+    return k, all_steps, result, limited_by, warnings
+
+
+#: A redundant arm's other start configurations, tried in turn when the plan cannot be followed from the
+#: first: its joints moved this far (rad) along the tool Jacobian's null space (an elbow swivel), then
+#: brought back onto the pre-grasp pose. The swivel decides which joint limits the motion runs into.
+SWIVELS_RAD = (0.6, -0.6)
+
+
+def _start_configurations(description, limits, T_pre, q_first, ik_cfg, dt, tolerance):
+    """(label, q_start): the first IK solution, then, for an arm with more joints than 6, swivelled ones."""
+    yield "the first start configuration", q_first
+    model = description.pinocchio_model
+    if model.nv <= 6:
+        return
+    data = model.createData()
+    J = pin.computeFrameJacobian(model, data, q_first, model.getFrameId(description.tcp_frame), pin.LOCAL)
+    null = np.linalg.svd(J)[2][-1]  # the direction that moves no part of the tool pose
+    for s in SWIVELS_RAD:
+        seed = np.clip(q_first + s * null, limits.q_min, limits.q_max)
+        q, dpos, drot = solve_pose(model, description.tcp_frame, limits, T_pre, seed, ik_cfg, dt)
+        if dpos <= tolerance[0] and drot <= tolerance[1]:
+            yield f"the start configuration swivelled {s:+g} rad", q
 
 
 def _dry_run_steps(steps, description, limits, q0, ik_cfg, dt, safety) -> dict:

@@ -17,9 +17,6 @@ import concurrent.futures
 import contextlib
 import faulthandler
 import os
-import socket
-import subprocess
-import sys
 import threading
 import weakref
 from dataclasses import dataclass
@@ -29,7 +26,7 @@ import mujoco
 import numpy as np
 
 from rigvid.drivers.errors import RigvidError
-from rigvid.drivers.realtime import starting_off_control_cpu
+from rigvid.drivers.child_process import ChildProcess
 
 #: How long the child may take to start (spawn, import MuJoCo, create the GL context) and to render.
 START_TIMEOUT_S = 60.0
@@ -143,21 +140,12 @@ def _stop_all(children: list) -> None:
 
 
 class _Child:
-    """One render process (``python -m rigvid.sim_backends.rendering``), on the end of a socket pair.
-
-    A plain subprocess rather than multiprocessing's spawn: it does not re-import the
-    caller's main module, so a script without a ``__main__`` guard can use real-time cameras.
-    Images come back as raw bytes.
-    """
+    """One render process; images come back as raw bytes."""
 
     def __init__(self, model: mujoco.MjModel, camera: str, shape: tuple[int, int]):
         self.shape = shape
-        ours, theirs = socket.socketpair()
-        for end in (ours, theirs):  # not the default timeout a library may have set (the xArm SDK sets 1 s)
-            end.setblocking(True)
-        with theirs, starting_off_control_cpu():
-            self._proc = subprocess.Popen([sys.executable, "-m", __spec__.name, str(theirs.fileno())], pass_fds=[theirs.fileno()])
-        self._conn = Connection(ours.detach())
+        self._proc = ChildProcess(__name__, "_render_main")
+        self._conn = self._proc.conn
         try:
             self._conn.send((camera, shape))
             self._conn.send_bytes(_model_bytes(model))
@@ -184,25 +172,12 @@ class _Child:
                 raise RigvidError(f"the render process did not {what} within {timeout_s:.0f} s")
             reply = self._conn.recv()
         except (EOFError, OSError) as exc:
-            raise RigvidError(f"the render process is gone ({self._exit_status()})") from exc
+            raise RigvidError(f"the render process is gone ({self._proc.exit_status()})") from exc
         if reply[0] != "ok":
             raise RigvidError(f"the render process failed: {reply[1]}")
 
-    def _exit_status(self) -> str:
-        try:
-            code = self._proc.wait(1.0)
-        except subprocess.TimeoutExpired:
-            return "still running"
-        return f"killed by signal {-code}" if code < 0 else f"exit code {code}"
-
     def stop(self) -> None:
-        with contextlib.suppress(OSError):
-            self._conn.close()  # the child sees the end of its input and exits
-        try:
-            self._proc.wait(5.0)
-        except subprocess.TimeoutExpired:
-            self._proc.kill()
-            self._proc.wait(1.0)
+        self._proc.stop()
 
 
 def _model_bytes(model: mujoco.MjModel) -> np.ndarray:
@@ -248,7 +223,3 @@ def _render_main(conn: Connection) -> None:
                 conn.send_bytes(memoryview(image).cast("B"))  # flat: send_bytes counts a view's first axis only
     finally:
         renderer.close()
-
-
-if __name__ == "__main__":
-    _render_main(Connection(int(sys.argv[1])))

@@ -25,7 +25,8 @@ folder) and every stage's adapter a recorded choice (:mod:`rigvid.skills.adapter
 ``plan``    calib.yaml (the scene's T_base_cam, or --calib) and plan.json
             (``build_plan``): the first grasp (grasp.json, then the alternatives; each
             also with the jaws turned 180 deg) and speed factor whose plan passes the IK
-            dry run
+            dry run (from the arm's first start configuration, else, for a 7-joint
+            arm, from one swivelled along the null space)
 ==========  ==========================================================================
 
 Grasp choice with task knowledge (the pour can, :meth:`SceneSource.grasp_hint`):

@@ -1,18 +1,27 @@
 """From a pose rollout to a plan and its execution; bad input is refused with its own message and writes nothing."""
 from __future__ import annotations
 
+import dataclasses
 import json
 import shutil
 
 import numpy as np
+import pinocchio as pin
 import pytest
 import yaml
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from rigvid.calibration.calib_file import read_calibration
+from rigvid.drivers.descriptions.xarm7 import xarm7
+from rigvid.drivers.errors import ValidationError
 from rigvid.drivers.frames import from_rotvec, make_T
 from rigvid.runtime.cli import main
-from rigvid.runtime.trajectory.grasp import retarget
+from rigvid.runtime.planner import build_plan, check_plan
+from rigvid.runtime.ik import dry_run
+from rigvid.runtime.safety_config import Box, load_safety_config
+from rigvid.runtime.trajectory.grasp import read_grasp, retarget
+from rigvid.runtime.trajectory.path import spline_path
 from rigvid.runtime.trajectory.plan import read_plan
 from rigvid.runtime.trajectory.rollout import read_rollout, write_rollout
 from rigvid.sim_backends.demo_rollout import record
@@ -65,6 +74,46 @@ def test_plot_writes_a_picture(inputs, capsys):
     assert _plan(inputs) == 0
     assert main(["plot", str(inputs / "plan.json"), "--out", str(inputs / "plan.png")]) == 0
     assert (inputs / "plan.png").stat().st_size > 10_000
+
+
+def test_an_obstacle_by_the_elbow_is_avoided_by_a_swivelled_start_configuration(demo):
+    """A keep-out box where the elbow ends up from the first start configuration: the 7-joint arm starts with its
+    elbow turned instead (the same pre-grasp tool pose), and the plan validates against the box."""
+    desc = xarm7()
+    safety = load_safety_config(desc, None)
+    rollout, grasp, calib = read_rollout(demo / "rollout.json"), read_grasp(demo / "grasp.json"), read_calibration(demo / "calib.yaml")
+    free, report = build_plan(rollout, calib.T_base_cam, grasp, desc, safety)
+    assert not any("swivelled" in w for w in report.warnings)
+    elbow = _link_positions(desc, safety, free, free.q_start, "link4")[-1]
+    blocked = dataclasses.replace(safety, keep_out=(Box("obstacle", elbow - 0.03, elbow + 0.03),))
+    plan, report = build_plan(rollout, calib.T_base_cam, grasp, desc, blocked)
+    used = [w for w in report.warnings if "swivelled" in w]
+    assert len(used) == 1 and "(from the first: step 'follow': link link4 would reach" in used[0]
+    assert np.linalg.norm(plan.q_start - free.q_start) > 0.3
+    np.testing.assert_allclose(_tool_pose(desc, plan.q_start), _tool_pose(desc, free.q_start), atol=1e-4)
+    check_plan(plan, desc, blocked)
+    with pytest.raises(ValidationError, match="link link4 would reach"):
+        check_plan(dataclasses.replace(plan, q_start=free.q_start), desc, blocked)
+
+
+def _tool_pose(desc, q) -> np.ndarray:
+    model = desc.pinocchio_model
+    data = model.createData()
+    pin.framesForwardKinematics(model, data, q)
+    return data.oMf[model.getFrameId(desc.tcp_frame)].homogeneous
+
+
+def _link_positions(desc, safety, plan, q, link) -> np.ndarray:
+    """Where ``link`` goes while the IK dry run follows the plan's paths from q."""
+    model, limits, dt = desc.pinocchio_model, safety.joint_limits(desc.limits), 1.0 / desc.control_rate_hz
+    data, frame, out = model.createData(), model.getFrameId(link), []
+    for step in plan.path_steps():
+        run = dry_run(model, desc.tcp_frame, limits, spline_path(step.t, step.T, dt), q)
+        for qk in run.q:
+            pin.framesForwardKinematics(model, data, qk)
+            out.append(data.oMf[frame].translation.copy())
+        q = run.q_final
+    return np.array(out)
 
 
 def _edit_rollout(d, fn):

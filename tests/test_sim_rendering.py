@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import os
+import signal
 import socket
 import subprocess
 import sys
@@ -106,8 +107,8 @@ def test_a_render_process_that_died_is_a_plain_error(robots):
     camera = robots[1].cameras["test"]
     camera.read()
     child = camera._renderer._children[0]._proc
-    child.kill()
-    child.wait(5.0)
+    os.kill(child.pid, signal.SIGKILL)
+    assert child.exit_status(5.0) == "killed by signal 9"
     with pytest.raises(RigvidError, match="render process is gone"):
         camera.read()
 
