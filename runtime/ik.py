@@ -174,6 +174,7 @@ class DryRun:
     q_final: np.ndarray  # after holding the path's end
     final_pos_err: float
     final_rot_err: float
+    worst_condition: float  # the Jacobian's condition number at the worst sample (singular above IKConfig.singular_start)
 
 
 def dry_run(model: pin.Model, frame: str, limits: JointLimits, path, q0: np.ndarray, config: IKConfig = IKConfig(), settle_steps: int = 250) -> DryRun:
@@ -181,7 +182,7 @@ def dry_run(model: pin.Model, frame: str, limits: JointLimits, path, q0: np.ndar
     ik = IKServo(model, frame, limits, path.dt, config)
     q = np.array(q0, dtype=float)
     target = pin.SE3.Identity()
-    qs, pos, rot = [], [], []
+    qs, pos, rot, cond = [], [], [], []
     for k in range(path.n + settle_steps):
         path.at(min(k + 1, path.n - 1) * path.dt, target)
         ik.step(q, target, q0)
@@ -191,13 +192,15 @@ def dry_run(model: pin.Model, frame: str, limits: JointLimits, path, q0: np.ndar
             qs.append(q.copy())
             pos.append(float(np.linalg.norm(T.translation - target.translation)))
             rot.append(float(np.linalg.norm(pin.log3(T.rotation.T @ target.rotation))))
+            cond.append(ik.condition)
     T = ik.frame_pose(q)
     final_pos = float(np.linalg.norm(T.translation - target.translation))
     final_rot = float(np.linalg.norm(pin.log3(T.rotation.T @ target.rotation)))
     pos.append(final_pos)
     rot.append(final_rot)
+    cond.append(ik.condition)
     worst = int(np.argmax(pos))
-    return DryRun(max(pos), max(rot), worst, np.array(qs).reshape(-1, len(q)), q.copy(), final_pos, final_rot)
+    return DryRun(max(pos), max(rot), worst, np.array(qs).reshape(-1, len(q)), q.copy(), final_pos, final_rot, cond[worst])
 
 
 def solve_pose(model: pin.Model, frame: str, limits: JointLimits, T_target: np.ndarray, q_seed: np.ndarray,

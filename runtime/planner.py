@@ -11,7 +11,9 @@ video): the smallest k that keeps TCP linear and angular speed (1/k) and acceler
 (1/k^2) within the safety configuration's limits for automatic runs, divided by the
 speed factor (<= 1 slows further). An IK dry run on the robot model then follows every
 step within the configured joint limits; where joints saturate their velocity limit, k
-grows and the dry run repeats.
+grows and the dry run repeats. It starts from the IK solution of the pre-grasp pose nearest
+the home configuration; when that cannot follow the steps, an arm with more than 6 joints
+tries the same tool pose with its elbow swivelled (``SWIVELS_RAD``).
 
 Validation. Anything malformed, unsafe or out of range raises ValidationError naming
 the step, the frame or sample, the value and the limit; nothing is written then.
@@ -141,7 +143,7 @@ def build_plan(
         raise ValidationError("; ".join(errors))
     warnings += timing_warnings
     if errors:
-        warnings.append(f"planned from {label} (from the first: {errors[0]})")
+        warnings.append(f"planned from {label}; from the first: {errors[0]}")
 
     plan = Plan(
         robot=description.name,
@@ -255,8 +257,8 @@ def _fit_timing(steps, follow_T, follow_obj, tail, fps, k, limited_by, ease_in, 
                 safety, options):
     """Dry-run the steps from q_start; slow the follow step down while joints saturate, as long as slowing down helps.
 
-    Returns (time scale, steps, dry-run result, what limits the timing, warnings); ValidationError when the
-    steps cannot be followed within the joint limits from q_start.
+    Returns (time scale, steps, dry-run result, what limits the timing, warnings); ValidationError when, from
+    q_start, the steps cannot be followed within the joint limits or a link would reach the table or a keep-out box.
     """
     warnings = []
     previous = None
@@ -280,7 +282,7 @@ def _fit_timing(steps, follow_T, follow_obj, tail, fps, k, limited_by, ease_in, 
         limited_by = "joint velocity (IK dry run)"
     if result["max_pos_err"] > options.reach_tolerance[0] or result["max_rot_err"] > options.reach_tolerance[1]:
         raise ValidationError(
-            f"step {result['worst_step']!r} sample {result['worst_sample']} cannot be followed within the joint limits: "
+            f"step {result['worst_step']!r} sample {result['worst_sample']} cannot be followed {_why(result, ik_cfg)}: "
             f"the tool would be {result['max_pos_err'] * 1e3:.1f} mm / {np.degrees(result['max_rot_err']):.1f} deg off "
             f"(limits {options.reach_tolerance[0] * 1e3:.0f} mm / {np.degrees(options.reach_tolerance[1]):.0f} deg)"
         )
@@ -291,7 +293,7 @@ def _fit_timing(steps, follow_T, follow_obj, tail, fps, k, limited_by, ease_in, 
 
 #: A redundant arm's other start configurations, tried in turn when the plan cannot be followed from the
 #: first: its joints moved this far (rad) along the tool Jacobian's null space (an elbow swivel), then
-#: brought back onto the pre-grasp pose. The swivel decides which joint limits the motion runs into.
+#: brought back onto the pre-grasp pose. The swivel decides which joint limits and obstacles the links run into.
 SWIVELS_RAD = (0.6, -0.6)
 
 
@@ -323,7 +325,8 @@ def _dry_run_paths(paths, description, limits, q0, ik_cfg, dt, safety) -> dict:
     data = model.createData()
     link_ids = [model.getFrameId(name) for name in safety.monitored_links]
     q = np.array(q0, dtype=float)
-    out = {"max_pos_err": 0.0, "max_rot_err": 0.0, "worst_step": None, "worst_sample": 0, "speed_ratio": 0.0, "follow_speed_ratio": 0.0}
+    out = {"max_pos_err": 0.0, "max_rot_err": 0.0, "worst_step": None, "worst_sample": 0, "worst_condition": 1.0,
+           "speed_ratio": 0.0, "follow_speed_ratio": 0.0}
     for name, path, step in paths:
         r = dry_run(model, description.tcp_frame, limits, path, q, ik_cfg)
         if r.max_pos_err > out["max_pos_err"]:
@@ -332,7 +335,7 @@ def _dry_run_paths(paths, description, limits, q0, ik_cfg, dt, safety) -> dict:
                 sample = min(sample, len(step.t) - 1)
             else:
                 sample = int(r.worst_index)
-            out.update(max_pos_err=r.max_pos_err, worst_step=name, worst_sample=sample)
+            out.update(max_pos_err=r.max_pos_err, worst_step=name, worst_sample=sample, worst_condition=r.worst_condition)
         out["max_rot_err"] = max(out["max_rot_err"], r.max_rot_err)
         speeds = np.abs(np.diff(np.vstack([q, r.q]), axis=0)) / dt
         ratio = float(np.max(speeds / limits.v_max)) if len(speeds) else 0.0
@@ -352,6 +355,15 @@ def _dry_run_paths(paths, description, limits, q0, ik_cfg, dt, safety) -> dict:
     return out
 
 
+def _why(result: dict, ik_cfg: IKConfig) -> str:
+    """Why the dry run fell behind at its worst sample: a singular configuration there, else the joint limits."""
+    c = result["worst_condition"]
+    if c > ik_cfg.singular_start:
+        return (f"near a singular configuration (the Jacobian's condition number is {c:.0f} there; the servo slows "
+                f"down from {ik_cfg.singular_start:g} and holds from {ik_cfg.singular_stop:g})")
+    return "within the joint limits"
+
+
 def check_paths(paths: list[tuple[str, PosePath]], description: RobotDescription, safety: SafetyConfig, q0: np.ndarray,
                 options: PlanOptions = PlanOptions()) -> dict:
     """Validate tool paths to be run in turn from q0 (a re-planned remainder): workspace, reach, joint speed, links."""
@@ -364,7 +376,7 @@ def check_paths(paths: list[tuple[str, PosePath]], description: RobotDescription
     result = _dry_run_paths([(n, p, None) for n, p in paths], description, limits, q0, IKConfig(), dt, safety)
     if result["max_pos_err"] > options.reach_tolerance[0] or result["max_rot_err"] > options.reach_tolerance[1]:
         raise ValidationError(
-            f"step {result['worst_step']!r} sample {result['worst_sample']} cannot be followed within the joint limits "
+            f"step {result['worst_step']!r} sample {result['worst_sample']} cannot be followed {_why(result, IKConfig())} "
             f"({result['max_pos_err'] * 1e3:.1f} mm / {np.degrees(result['max_rot_err']):.1f} deg off)"
         )
     if result["speed_ratio"] > 1.0 + 1e-6:
@@ -394,7 +406,7 @@ def check_plan(plan: Plan, description: RobotDescription, safety: SafetyConfig, 
     result = _dry_run_steps(list(plan.steps), description, limits, plan.q_start, IKConfig(), dt, safety)
     if result["max_pos_err"] > options.reach_tolerance[0] or result["max_rot_err"] > options.reach_tolerance[1]:
         raise ValidationError(
-            f"plan step {result['worst_step']!r} sample {result['worst_sample']} cannot be followed within the joint limits "
+            f"plan step {result['worst_step']!r} sample {result['worst_sample']} cannot be followed {_why(result, IKConfig())} "
             f"({result['max_pos_err'] * 1e3:.1f} mm / {np.degrees(result['max_rot_err']):.1f} deg off)"
         )
     first = plan.path_steps()[0].T[0] if plan.path_steps() else None

@@ -17,11 +17,11 @@ from rigvid.drivers.descriptions.xarm7 import xarm7
 from rigvid.drivers.errors import ValidationError
 from rigvid.drivers.frames import from_rotvec, make_T
 from rigvid.runtime.cli import main
-from rigvid.runtime.planner import build_plan, check_plan
+from rigvid.runtime.planner import build_plan, check_paths, check_plan
 from rigvid.runtime.ik import dry_run
 from rigvid.runtime.safety_config import Box, load_safety_config
 from rigvid.runtime.trajectory.grasp import read_grasp, retarget
-from rigvid.runtime.trajectory.path import spline_path
+from rigvid.runtime.trajectory.path import CartesianLimits, linear_path, spline_path
 from rigvid.runtime.trajectory.plan import read_plan
 from rigvid.runtime.trajectory.rollout import read_rollout, write_rollout
 from rigvid.sim_backends.demo_rollout import record
@@ -88,12 +88,27 @@ def test_an_obstacle_by_the_elbow_is_avoided_by_a_swivelled_start_configuration(
     blocked = dataclasses.replace(safety, keep_out=(Box("obstacle", elbow - 0.03, elbow + 0.03),))
     plan, report = build_plan(rollout, calib.T_base_cam, grasp, desc, blocked)
     used = [w for w in report.warnings if "swivelled" in w]
-    assert len(used) == 1 and "(from the first: step 'follow': link link4 would reach" in used[0]
+    assert len(used) == 1 and "; from the first: step 'follow': link link4 would reach" in used[0]
     assert np.linalg.norm(plan.q_start - free.q_start) > 0.3
     np.testing.assert_allclose(_tool_pose(desc, plan.q_start), _tool_pose(desc, free.q_start), atol=1e-4)
     check_plan(plan, desc, blocked)
     with pytest.raises(ValidationError, match="link link4 would reach"):
         check_plan(dataclasses.replace(plan, q_start=free.q_start), desc, blocked)
+
+
+def test_a_path_out_to_full_stretch_is_refused_as_singular_not_as_a_joint_limit():
+    desc = xarm7()
+    safety = load_safety_config(desc, None)
+    q = np.zeros(7)
+    q[1], q[3] = -0.7, 0.2  # reaching forward, the elbow almost straight
+    T0 = _tool_pose(desc, q)
+    out = T0[:3, 3] - (0.0, 0.0, 0.267)  # away from the shoulder: straightens the elbow
+    path = linear_path(T0, make_T(t=0.15 * out / np.linalg.norm(out)) @ T0, 0.004, CartesianLimits(v=0.1, a=0.5, w=0.5, alpha=1.0))
+    with pytest.raises(ValidationError, match=r"cannot be followed near a singular configuration \(the Jacobian's "
+                                              r"condition number is \d+ there; the servo slows down from 17 and holds from 30\)"):
+        check_paths([("out", path)], desc, safety, q)
+    back = linear_path(T0, make_T(t=-0.1 * out / np.linalg.norm(out)) @ T0, 0.004, CartesianLimits(v=0.1, a=0.5, w=0.5, alpha=1.0))
+    assert check_paths([("back", back)], desc, safety, q)["max_pos_err"] < 1e-3  # bending the elbow is fine
 
 
 def _tool_pose(desc, q) -> np.ndarray:
