@@ -4,7 +4,8 @@ For every seed the front end runs once (as ``rigvid demo`` does), then the plan 
 closed loop three times in fresh simulations: no perturbation, ``push``, ``twist``. Prints one
 JSON line per execution as it finishes and a summary object last: success counts, runs that
 logged detection -> recovery -> resume, spurious recoveries (any recovery without a
-perturbation), the worst detection latency in tracker frames.
+perturbation), the worst detection latency in tracker frames. A seed whose front end finds
+no plan counts as a failed run of every kind.
 
 Run: python benchmarks/closed_loop_eval.py [--seeds N] [--first S] [--out DIR] [--kinds none,push,twist]
 (with --out, a seed's run folder that already holds a plan is reused: its front end is not run again)
