@@ -34,8 +34,8 @@ def _front_end_failure(seed: int, kind: str | None, exc: Exception) -> dict:
 
 
 def main() -> dict:
-    from rigvid.skills.demo_execution import execute_demo
     from rigvid.drivers.errors import RigvidError
+    from rigvid.skills.demo_execution import execute_demo
     from rigvid.skills.pipeline import load_run, new_run, run_stages
     from rigvid.skills.pour import COMMAND
 

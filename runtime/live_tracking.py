@@ -220,7 +220,7 @@ SLOTS = 3
 class TrackerProcess:
     """Real time: the LiveTracker in a child process; frames in shared memory; :meth:`next` is non-blocking.
 
-    Start it (it spawns the child and builds the tracker there, a few seconds) before the
+    Start it (it starts the child and builds the tracker there, a few seconds) before the
     control loop runs; :meth:`register` then finds the object, :meth:`start_streaming`
     starts the capture thread.
     """
@@ -293,8 +293,7 @@ class TrackerProcess:
             self._thread.join(2.0)
             self._thread = None
         if self._proc.alive():
-            with contextlib.suppress(OSError, ValueError):
-                self._send(("stop",))
+            self._send(("stop",))
         self._proc.stop()
         for shm in (self._rgb_shm, self._depth_shm):
             with contextlib.suppress(FileNotFoundError):
@@ -327,7 +326,7 @@ class TrackerProcess:
                 elif self._conn.poll(delay):
                     continue  # a reply came early: take it, then wait out the rest of the period
         except (EOFError, OSError):
-            self.error = f"the tracker process is gone ({self._proc.exit_status()})"
+            self.error = self._gone()
 
     def _capture(self, slot: int):
         frame = self.camera.read(color=self._color)
@@ -354,7 +353,7 @@ class TrackerProcess:
             with self._send_lock:
                 self._conn.send(msg)
         except OSError:  # the reader (a reply's wait, the runner's error check) says so in plain words
-            self.error = f"the tracker process is gone ({self._proc.exit_status()})"
+            self.error = self._gone()
 
     def _recv(self, timeout_s: float):
         try:
@@ -362,7 +361,10 @@ class TrackerProcess:
                 return ("error", f"no reply within {timeout_s:.0f} s")
             return self._conn.recv()
         except (EOFError, OSError):
-            return ("error", f"the tracker process is gone ({self._proc.exit_status()})")
+            return ("error", self._gone())
+
+    def _gone(self) -> str:
+        return f"the tracker process is gone ({self._proc.exit_status()})"
 
 
 @dataclass

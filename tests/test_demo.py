@@ -118,8 +118,8 @@ def test_a_twist_in_the_grasp_is_detected_realigned_and_the_pour_still_succeeds(
     assert run["deviations_detected"] >= 1 and run["detection_latency_frames_max"] <= 2
     if not run["ok"]:
         # Open3D's ICP is not bit-reproducible from run to run: in about one run in four (2 of 8 on
-        # this machine) the re-estimated grasp makes the corrected plan pass a joint limit, and
-        # validation must then refuse it before anything moves.
+        # this machine) the re-estimated grasp makes the corrected plan pass a joint limit or a singular
+        # configuration, and validation must then refuse it before anything moves.
         assert "re-alignment rejected, nothing moved" in run["message"], run["message"]
         return
     assert out["check"].success, run["message"]

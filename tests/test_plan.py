@@ -17,8 +17,9 @@ from rigvid.drivers.descriptions.xarm7 import xarm7
 from rigvid.drivers.errors import ValidationError
 from rigvid.drivers.frames import from_rotvec, make_T
 from rigvid.runtime.cli import main
-from rigvid.runtime.planner import build_plan, check_paths, check_plan
 from rigvid.runtime.ik import dry_run
+from rigvid.runtime.planner import build_plan, check_paths, check_plan
+from rigvid.runtime.live_tracking import ToolKinematics
 from rigvid.runtime.safety_config import Box, load_safety_config
 from rigvid.runtime.trajectory.grasp import read_grasp, retarget
 from rigvid.runtime.trajectory.path import CartesianLimits, linear_path, spline_path
@@ -90,7 +91,8 @@ def test_an_obstacle_by_the_elbow_is_avoided_by_a_swivelled_start_configuration(
     used = [w for w in report.warnings if "swivelled" in w]
     assert len(used) == 1 and "; from the first: step 'follow': link link4 would reach" in used[0]
     assert np.linalg.norm(plan.q_start - free.q_start) > 0.3
-    np.testing.assert_allclose(_tool_pose(desc, plan.q_start), _tool_pose(desc, free.q_start), atol=1e-4)
+    tool_pose = ToolKinematics(desc)
+    np.testing.assert_allclose(tool_pose(plan.q_start), tool_pose(free.q_start), atol=1e-4)
     check_plan(plan, desc, blocked)
     with pytest.raises(ValidationError, match="link link4 would reach"):
         check_plan(dataclasses.replace(plan, q_start=free.q_start), desc, blocked)
@@ -101,7 +103,7 @@ def test_a_path_out_to_full_stretch_is_refused_as_singular_not_as_a_joint_limit(
     safety = load_safety_config(desc, None)
     q = np.zeros(7)
     q[1], q[3] = -0.7, 0.2  # reaching forward, the elbow almost straight
-    T0 = _tool_pose(desc, q)
+    T0 = ToolKinematics(desc)(q)
     out = T0[:3, 3] - (0.0, 0.0, 0.267)  # away from the shoulder: straightens the elbow
     path = linear_path(T0, make_T(t=0.15 * out / np.linalg.norm(out)) @ T0, 0.004, CartesianLimits(v=0.1, a=0.5, w=0.5, alpha=1.0))
     with pytest.raises(ValidationError, match=r"cannot be followed near a singular configuration \(the Jacobian's "
@@ -109,13 +111,6 @@ def test_a_path_out_to_full_stretch_is_refused_as_singular_not_as_a_joint_limit(
         check_paths([("out", path)], desc, safety, q)
     back = linear_path(T0, make_T(t=-0.1 * out / np.linalg.norm(out)) @ T0, 0.004, CartesianLimits(v=0.1, a=0.5, w=0.5, alpha=1.0))
     assert check_paths([("back", back)], desc, safety, q)["max_pos_err"] < 1e-3  # bending the elbow is fine
-
-
-def _tool_pose(desc, q) -> np.ndarray:
-    model = desc.pinocchio_model
-    data = model.createData()
-    pin.framesForwardKinematics(model, data, q)
-    return data.oMf[model.getFrameId(desc.tcp_frame)].homogeneous
 
 
 def _link_positions(desc, safety, plan, q, link) -> np.ndarray:
